@@ -1,0 +1,1 @@
+"""RadarScenes reading, synthetic scenarios, Parquet conversion and the DataModule."""

@@ -1,0 +1,158 @@
+"""The one schema every estimator reads and writes (see DESIGN.md, "The schema").
+
+One step of a batch of tracks has batch dims ``[*B]``; a sequence has ``[*B, T]``.
+State is 6-D ``(x, y, vx, vy, ax, ay)``; a measurement point is 4-D ``(x, y, vx, vy)``.
+Every nested key lives here, once, as a constant; code never spells a key twice.
+
+Example:
+    >>> import torch
+    >>> from estimators import keys
+    >>> spec = keys.step_input_spec(batch_shape=(3,), n_points=2)
+    >>> td = spec.zero()
+    >>> td[keys.MEASUREMENT_Z].shape
+    torch.Size([3, 2, 4])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Composite, Unbounded
+
+STATE_DIM = 6
+MEASUREMENT_DIM = 4
+STATE_NAMES = ("x", "y", "vx", "vy", "ax", "ay")
+MEASUREMENT_NAMES = STATE_NAMES[:MEASUREMENT_DIM]
+POSITION = slice(0, 2)
+VELOCITY = slice(2, 4)
+ACCELERATION = slice(4, 6)
+OBSERVED = slice(0, MEASUREMENT_DIM)  # H = [I_4 0]: the measurement observes these states
+
+# --- inputs --------------------------------------------------------------------------
+MEASUREMENT_Z = ("measurement", "z")  # [*B, P, 4]
+MEASUREMENT_R = ("measurement", "R")  # [*B, P, 4, 4]
+MEASUREMENT_MASK = ("measurement", "mask")  # [*B, P] bool: which points are real
+DT = "dt"  # [*B] seconds since the track's previous step
+IS_INIT = "is_init"  # [*B, 1] bool: this step starts a track (torchrl's convention)
+
+TARGET_STATE = ("target", "state")  # [*B, 6] ground truth
+TARGET_MASK = ("target", "mask")  # [*B, 6] bool: which components of it are known
+TARGET_RANGE = ("target", "range")  # [*B] distance ego -> object, for the loss weight
+
+# --- outputs shared by every estimator ------------------------------------------------
+PRIOR_STATE = ("prior", "state")  # [*B, 6] after predict
+PRIOR_COVARIANCE = ("prior", "covariance")  # [*B, 6, 6]
+POSTERIOR_STATE = ("posterior", "state")  # [*B, 6] after all of the step's updates
+POSTERIOR_COVARIANCE = ("posterior", "covariance")  # [*B, 6, 6]
+# Which 6x6 entries of the posterior covariance the estimator actually knows. Classical
+# filters know all of them; KalmanNet cannot know the acceleration block and says so.
+POSTERIOR_COVARIANCE_KNOWN = ("posterior", "covariance_known")  # [*B, 6, 6] bool
+INNOVATION_RESIDUAL = ("innovation", "residual")  # [*B, P, 4] nu of each sequential update
+INNOVATION_COVARIANCE = ("innovation", "covariance")  # [*B, P, 4, 4] S of each update
+INNOVATION_LOG_LIKELIHOOD = ("innovation", "log_likelihood")  # [*B, P] log N(nu; 0, S)
+# Which of the P updates happened: a masked point, or the point a track was initialised
+# from, has no innovation. NIS is computed over these only.
+INNOVATION_MASK = ("innovation", "mask")  # [*B, P] bool
+
+# --- estimator-owned recurrent state (never on the module) -----------------------------
+IMM_PROBABILITIES = ("imm", "probabilities")  # [*B, r] mode probabilities mu after update
+IMM_STATE = ("imm", "state")  # [*B, r, 6] model-matched posterior states
+IMM_COVARIANCE = ("imm", "covariance")  # [*B, r, 6, 6] model-matched posterior covariances
+IMM_PRIOR_PROBABILITIES = ("imm", "prior_probabilities")  # [*B, r] c-bar (predicted mu)
+
+STEP_INPUT_KEYS = (MEASUREMENT_Z, MEASUREMENT_R, MEASUREMENT_MASK, DT, IS_INIT)
+COMMON_OUTPUT_KEYS = (
+    PRIOR_STATE,
+    PRIOR_COVARIANCE,
+    POSTERIOR_STATE,
+    POSTERIOR_COVARIANCE,
+    POSTERIOR_COVARIANCE_KNOWN,
+    INNOVATION_RESIDUAL,
+    INNOVATION_COVARIANCE,
+    INNOVATION_LOG_LIKELIHOOD,
+    INNOVATION_MASK,
+)
+
+
+def _unbounded(shape: Sequence[int], dtype, device) -> Unbounded:
+    return Unbounded(shape=torch.Size(shape), dtype=dtype, device=device)
+
+
+def _binary(shape: Sequence[int], device) -> Binary:
+    shape = torch.Size(shape)
+    return Binary(n=shape[-1] if len(shape) else 1, shape=shape, dtype=torch.bool, device=device)
+
+
+def step_input_spec(
+    batch_shape: Sequence[int],
+    n_points: int,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> Composite:
+    """The spec of one step's inputs for ``batch_shape`` tracks with up to ``n_points`` points."""
+    b = tuple(batch_shape)
+    return Composite(
+        {
+            MEASUREMENT_Z: _unbounded((*b, n_points, MEASUREMENT_DIM), dtype, device),
+            MEASUREMENT_R: _unbounded((*b, n_points, MEASUREMENT_DIM, MEASUREMENT_DIM), dtype, device),
+            MEASUREMENT_MASK: _binary((*b, n_points), device),
+            DT: _unbounded(b, dtype, device),
+            IS_INIT: _binary((*b, 1), device),
+        },
+        shape=torch.Size(b),
+        device=device,
+    )
+
+
+def output_spec(
+    batch_shape: Sequence[int],
+    n_points: int,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+    state: Composite | dict | None = None,
+) -> Composite:
+    """The spec of one step's outputs: the shared keys plus the estimator's own ``state``.
+
+    Args:
+        batch_shape: the track batch dims ``[*B]``.
+        n_points: P, the number of measurement points per step.
+        dtype: floating dtype of the estimator.
+        device: where the tensors live.
+        state: extra leaf specs keyed by nested key (the estimator's recurrent state).
+    """
+    b = tuple(batch_shape)
+    n, m = MEASUREMENT_DIM, STATE_DIM
+    leaves = {
+        PRIOR_STATE: _unbounded((*b, m), dtype, device),
+        PRIOR_COVARIANCE: _unbounded((*b, m, m), dtype, device),
+        POSTERIOR_STATE: _unbounded((*b, m), dtype, device),
+        POSTERIOR_COVARIANCE: _unbounded((*b, m, m), dtype, device),
+        POSTERIOR_COVARIANCE_KNOWN: _binary((*b, m, m), device),
+        INNOVATION_RESIDUAL: _unbounded((*b, n_points, n), dtype, device),
+        INNOVATION_COVARIANCE: _unbounded((*b, n_points, n, n), dtype, device),
+        INNOVATION_LOG_LIKELIHOOD: _unbounded((*b, n_points), dtype, device),
+        INNOVATION_MASK: _binary((*b, n_points), device),
+    }
+    leaves.update(dict(state or {}))
+    return Composite(leaves, shape=torch.Size(b), device=device)
+
+
+def spec_mismatches(spec: Composite, td: TensorDictBase) -> list[str]:
+    """Every leaf of ``spec`` that ``td`` lacks or holds with another shape or dtype.
+
+    torchrl's ``spec.is_in`` broadcasts shapes and raises on some mismatches; this names
+    each problem exactly, which is what a schema error message needs.
+    """
+    problems = []
+    for key in spec.keys(include_nested=True, leaves_only=True):
+        leaf = spec[key]
+        value = td.get(key, None)
+        if value is None:
+            problems.append(f"missing key {key!r}")
+        elif value.shape != leaf.shape:
+            problems.append(f"key {key!r}: shape {tuple(value.shape)}, expected {tuple(leaf.shape)}")
+        elif value.dtype != leaf.dtype:
+            problems.append(f"key {key!r}: dtype {value.dtype}, expected {leaf.dtype}")
+    return problems

@@ -1,0 +1,168 @@
+"""Motion models over the shared 6-D state ``(x, y, vx, vy, ax, ay)``.
+
+Each model gives batched ``F(dt)`` and ``Q(dt)`` for a per-track, per-step ``dt`` tensor of
+any shape ``[*B]``, returning ``[*B, 6, 6]``. The noise models are Bar-Shalom's discrete
+ones (Bar-Shalom, Li, Kirubarajan 2001, §6.3): the noise is a per-step random
+acceleration (CV, CT) or acceleration increment (CA) entering through
+``Gamma = [dt²/2, dt, 1]`` per axis, ``Q = std² · Gamma Gammaᵀ``, isotropic in x and y.
+In CV and CT the acceleration state is that random acceleration (its mean is the
+manoeuvre's own: 0 for CV, the centripetal ``ω × v`` for CT), so all three models describe
+the same physical quantities and an IMM can mix them without changing dimension.
+
+Note that the discrete models' noise is per step, not per second: a step twice as long
+gets the same acceleration variance.
+
+Example:
+    >>> import torch
+    >>> from estimators.motion import ConstantAcceleration
+    >>> model = ConstantAcceleration(noise_std=2.0)
+    >>> F, Q = model(torch.tensor([0.1, 0.2]))
+    >>> F.shape, Q.shape
+    (torch.Size([2, 6, 6]), torch.Size([2, 6, 6]))
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+def _per_axis(block: Tensor) -> Tensor:
+    """Expand a per-axis ``[*B, 3, 3]`` matrix over (pos, vel, acc) to ``[*B, 6, 6]``.
+
+    The state interleaves the axes (x, y, vx, vy, ax, ay), so entry (i, j) of the per-axis
+    block lands at (2i + a, 2j + a) for axis a: a Kronecker product with I₂.
+    """
+    eye2 = torch.eye(2, dtype=block.dtype, device=block.device)
+    full = block[..., :, None, :, None] * eye2[:, None, :]
+    return full.reshape(*block.shape[:-2], 6, 6)
+
+
+def _discrete_noise(dt: Tensor, variance: Tensor) -> Tensor:
+    """``variance · Gamma Gammaᵀ ⊗ I₂`` with ``Gamma = [dt²/2, dt, 1]``."""
+    gamma = torch.stack([0.5 * dt * dt, dt, torch.ones_like(dt)], dim=-1)
+    return _per_axis(variance * gamma[..., :, None] * gamma[..., None, :])
+
+
+class MotionModel(nn.Module):
+    """Base class: a noise standard deviation, optionally learnable, and ``F``, ``Q`` of ``dt``.
+
+    Args:
+        noise_std: standard deviation of the per-step random acceleration (m/s²).
+        learnable: if True the noise std is a trainable parameter (kept positive by a log
+            parametrisation); otherwise it is frozen.
+    """
+
+    def __init__(self, noise_std: float = 1.0, learnable: bool = False) -> None:
+        super().__init__()
+        if not noise_std > 0 or not math.isfinite(noise_std):
+            raise ValueError(f"noise_std must be positive and finite, got {noise_std}")
+        self.log_noise_std = nn.Parameter(torch.tensor(math.log(noise_std)), requires_grad=learnable)
+
+    @property
+    def noise_std(self) -> Tensor:
+        return self.log_noise_std.exp()
+
+    def transition(self, dt: Tensor) -> Tensor:
+        """``F(dt)``: ``[*B] -> [*B, 6, 6]``."""
+        raise NotImplementedError
+
+    def process_noise(self, dt: Tensor) -> Tensor:
+        """``Q(dt)``: ``[*B] -> [*B, 6, 6]``; the noise std is cast to ``dt``'s dtype."""
+        return _discrete_noise(dt, self.noise_std.to(dt.dtype) ** 2)
+
+    def forward(self, dt: Tensor) -> tuple[Tensor, Tensor]:
+        return self.transition(dt), self.process_noise(dt)
+
+    def extra_repr(self) -> str:
+        return f"noise_std={self.noise_std.item():.4g}, learnable={self.log_noise_std.requires_grad}"
+
+
+class ConstantVelocity(MotionModel):
+    """Constant velocity with discrete white-noise acceleration (DWNA, Bar-Shalom §6.3.2).
+
+    The acceleration state carries the step's random acceleration (mean 0), so
+    ``F_aa = 0`` and ``Q`` includes the acceleration row of ``Gamma``.
+
+    Example:
+        >>> import torch
+        >>> F = ConstantVelocity(noise_std=1.0).transition(torch.tensor(0.5))
+        >>> float(F[0, 2]), float(F[4, 4])
+        (0.5, 0.0)
+    """
+
+    def transition(self, dt: Tensor) -> Tensor:
+        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
+        rows = [[one, dt, zero], [zero, one, zero], [zero, zero, zero]]
+        return _per_axis(torch.stack([torch.stack(r, -1) for r in rows], -2))
+
+
+class ConstantAcceleration(MotionModel):
+    """Constant acceleration with a discrete Wiener-process acceleration (Bar-Shalom §6.3.3).
+
+    ``noise_std`` is the standard deviation of the acceleration increment over one step.
+
+    Example:
+        >>> import torch
+        >>> F = ConstantAcceleration().transition(torch.tensor(2.0))
+        >>> float(F[0, 4]), float(F[2, 4])
+        (2.0, 2.0)
+    """
+
+    def transition(self, dt: Tensor) -> Tensor:
+        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
+        rows = [[one, dt, 0.5 * dt * dt], [zero, one, dt], [zero, zero, one]]
+        return _per_axis(torch.stack([torch.stack(r, -1) for r in rows], -2))
+
+
+class ConstantTurn(MotionModel):
+    """Coordinated turn with known turn rate ω (Bar-Shalom §11.7.1), linear in the state.
+
+    Position and velocity follow the exact rotation of the velocity vector by ``ω·dt``;
+    the acceleration state is the centripetal acceleration ``ω × v`` at the end of the step
+    plus the random acceleration (DWNA noise as in :class:`ConstantVelocity`). ω > 0 turns
+    left (counter-clockwise, y to the left of x).
+
+    Args:
+        turn_rate: ω in rad/s (0 reduces to constant velocity).
+        noise_std: as in :class:`MotionModel`.
+        learnable: as in :class:`MotionModel` (ω itself stays fixed).
+
+    Example:
+        >>> import math, torch
+        >>> F = ConstantTurn(turn_rate=math.pi / 2).transition(torch.tensor(1.0))
+        >>> v = F[2:4, 2:4] @ torch.tensor([1.0, 0.0])   # a quarter turn: x-velocity -> y
+        >>> [round(float(c), 6) for c in v]
+        [0.0, 1.0]
+    """
+
+    def __init__(self, turn_rate: float, noise_std: float = 1.0, learnable: bool = False) -> None:
+        super().__init__(noise_std=noise_std, learnable=learnable)
+        if not math.isfinite(turn_rate):
+            raise ValueError(f"turn_rate must be finite, got {turn_rate}")
+        self.turn_rate = float(turn_rate)
+
+    def transition(self, dt: Tensor) -> Tensor:
+        w = self.turn_rate
+        angle = w * dt
+        sin, cos = torch.sin(angle), torch.cos(angle)
+        # sin(ωT)/ω and (1-cos ωT)/ω written with sinc so that ω -> 0 is exact (torch.sinc
+        # is the normalised sin(πx)/(πx)).
+        sin_over_w = dt * torch.sinc(angle / math.pi)
+        one_minus_cos_over_w = dt * torch.sin(0.5 * angle) * torch.sinc(angle / (2 * math.pi))
+        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
+        # State order (x, y, vx, vy, ax, ay).
+        rows = [
+            [one, zero, sin_over_w, -one_minus_cos_over_w, zero, zero],
+            [zero, one, one_minus_cos_over_w, sin_over_w, zero, zero],
+            [zero, zero, cos, -sin, zero, zero],
+            [zero, zero, sin, cos, zero, zero],
+            [zero, zero, -w * sin, -w * cos, zero, zero],  # ax' = -ω vy'
+            [zero, zero, w * cos, -w * sin, zero, zero],  # ay' = +ω vx'
+        ]
+        return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+    def extra_repr(self) -> str:
+        return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()

@@ -1,0 +1,1 @@
+"""Lightning task, command line and YAML recipes of kalmanbench."""
