@@ -1,0 +1,20 @@
+"""Interchangeable state estimators sharing one tensordict schema (see estimators.keys)."""
+
+from estimators import keys
+from estimators.base import Estimator
+from estimators.imm import IMM
+from estimators.kalman import KalmanFilter
+from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
+from estimators.rollout import rollout
+
+__all__ = [
+    "IMM",
+    "ConstantAcceleration",
+    "ConstantTurn",
+    "ConstantVelocity",
+    "Estimator",
+    "KalmanFilter",
+    "MotionModel",
+    "keys",
+    "rollout",
+]

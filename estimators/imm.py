@@ -1,0 +1,205 @@
+"""Interacting multiple model (IMM) estimator (Bar-Shalom, Li, Kirubarajan 2001, §11.6.6).
+
+All models share the 6-D state, so mixing and combination are plain moment matching.
+Mode likelihoods are kept in the log domain; a missed detection (no real point) leaves the
+mode probabilities at the predicted ones, ``μ = c̄``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+from torchrl.data import Unbounded
+
+from estimators import keys
+from estimators.base import Estimator
+from estimators.kalman import initial_estimate, predict, symmetrise, update
+from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
+
+# Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
+# turning at an urban junction (radius ~15-30 m at 5-10 m/s); gentler turns and lane
+# changes are covered by mixing CT with CV/CA.
+DEFAULT_TURN_RATE = 0.35
+# Probability of staying in a mode per step. Radar steps of one target arrive at ~13.5-50 Hz
+# (one to four radars see it), so 0.97 is an expected sojourn of ~33 steps, about 1-2 s:
+# the length of a turn-in, a lane change or a braking phase.
+DEFAULT_STAY_PROBABILITY = 0.97
+
+
+def default_models() -> list[MotionModel]:
+    """CV, CA, CT(+ω), CT(−ω): cruise, speed changes, left and right turns."""
+    return [
+        ConstantVelocity(noise_std=0.5),
+        ConstantAcceleration(noise_std=0.5),
+        ConstantTurn(turn_rate=DEFAULT_TURN_RATE, noise_std=0.5),
+        ConstantTurn(turn_rate=-DEFAULT_TURN_RATE, noise_std=0.5),
+    ]
+
+
+def uniform_transition(n_models: int, stay_probability: float = DEFAULT_STAY_PROBABILITY) -> list[list[float]]:
+    """A Markov matrix that stays with ``stay_probability`` and switches uniformly otherwise."""
+    if n_models == 1:
+        return [[1.0]]
+    switch = (1.0 - stay_probability) / (n_models - 1)
+    return [[stay_probability if i == j else switch for j in range(n_models)] for i in range(n_models)]
+
+
+def _check_probabilities(name: str, value: Tensor, shape: tuple) -> None:
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{name}: shape {tuple(value.shape)}, expected {shape}")
+    if not torch.isfinite(value).all() or (value < 0).any():
+        raise ValueError(f"{name}: entries must be finite probabilities >= 0")
+    sums = value.sum(-1)
+    if not torch.allclose(sums, torch.ones_like(sums), atol=1e-6):
+        raise ValueError(f"{name}: rows must sum to 1, got sums {sums.tolist()}")
+
+
+class IMM(Estimator):
+    """Interacting multiple model filter over a bank of motion models.
+
+    Per step: mixing with the Markov transition matrix ``p_ij``, model-matched prediction
+    and sequential updates over the step's real points, mode probabilities from the
+    log-likelihoods, and combination by moment matching. Writes the combined prior
+    (predicted) and posterior, the innovation of the mixture for each update, and its own
+    recurrent state under ``("imm", ...)``.
+
+    Args:
+        models: the motion models (default :func:`default_models`: CV, CA, CT(±0.35 rad/s)).
+        transition: ``r x r`` Markov matrix, rows summing to 1; entry (i, j) is the
+            probability of switching from model i to model j in one step (default
+            :func:`uniform_transition`, staying with probability 0.97).
+        initial_probabilities: mode probabilities at a track's start (default uniform).
+        learnable_transition: fit the transition matrix by gradient descent (row-wise
+            softmax of logits keeps it a Markov matrix).
+        initial_acceleration_std: prior acceleration std at a track's start (m/s²).
+        validate: check each step's inputs.
+
+    Example:
+        >>> from estimators import IMM, rollout
+        >>> from estimators.testing import random_sequence
+        >>> out = rollout(IMM(), random_sequence(batch=3, steps=20))
+        >>> out["imm", "probabilities"].shape
+        torch.Size([3, 20, 4])
+    """
+
+    state_keys = (keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
+    extra_out_keys = (keys.IMM_PRIOR_PROBABILITIES,)
+
+    def __init__(
+        self,
+        models: Sequence[MotionModel] | None = None,
+        transition: Sequence[Sequence[float]] | Tensor | None = None,
+        initial_probabilities: Sequence[float] | Tensor | None = None,
+        learnable_transition: bool = False,
+        initial_acceleration_std: float = 3.0,
+        validate: bool = True,
+    ) -> None:
+        super().__init__(validate=validate)
+        self.models = nn.ModuleList(models if models is not None else default_models())
+        r = len(self.models)
+        if r == 0:
+            raise ValueError("models: an IMM needs at least one motion model")
+        transition = torch.as_tensor(transition if transition is not None else uniform_transition(r), dtype=torch.float64)
+        _check_probabilities("transition", transition, (r, r))
+        initial = torch.full((r,), 1.0 / r, dtype=torch.float64) if initial_probabilities is None else torch.as_tensor(initial_probabilities, dtype=torch.float64)
+        _check_probabilities("initial_probabilities", initial, (r,))
+        # log p_ij; zeros become -inf and stay exactly zero under the softmax.
+        self.transition_logits = nn.Parameter(transition.log().float(), requires_grad=learnable_transition)
+        self.register_buffer("initial_probabilities", initial.float())
+        if not initial_acceleration_std > 0:
+            raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
+        self.initial_acceleration_std = float(initial_acceleration_std)
+
+    @property
+    def transition_matrix(self) -> Tensor:
+        return torch.softmax(self.transition_logits, dim=-1)
+
+    def state_spec(self, batch_shape, dtype, device):
+        b, r = tuple(batch_shape), len(self.models)
+        return {
+            keys.IMM_PROBABILITIES: Unbounded(shape=(*b, r), dtype=dtype, device=device),
+            keys.IMM_PRIOR_PROBABILITIES: Unbounded(shape=(*b, r), dtype=dtype, device=device),
+            keys.IMM_STATE: Unbounded(shape=(*b, r, 6), dtype=dtype, device=device),
+            keys.IMM_COVARIANCE: Unbounded(shape=(*b, r, 6, 6), dtype=dtype, device=device),
+        }
+
+    def _mix_and_predict(self, probabilities: Tensor, states: Tensor, covariances: Tensor, dt: Tensor):
+        """Mixing (interaction) then model-matched prediction; returns c̄, x⁻_j, P⁻_j."""
+        transition = self.transition_matrix.to(states.dtype)
+        predicted = probabilities @ transition  # c̄_j = Σ_i μ_i p_ij
+        tiny = torch.finfo(states.dtype).tiny
+        mixing = transition * probabilities[..., :, None] / predicted.clamp_min(tiny)[..., None, :]  # μ_{i|j}
+        mixed_states = torch.einsum("...ij,...id->...jd", mixing, states)
+        spread = states[..., None, :, :] - mixed_states[..., :, None, :]  # x_i - x0_j at [j, i]
+        mixed_covariances = torch.einsum("...ij,...ide->...jde", mixing, covariances) + torch.einsum(
+            "...ij,...jid,...jie->...jde", mixing, spread, spread
+        )
+        transitions, noises = zip(*(model(dt) for model in self.models))
+        pred_states, pred_covs = predict(mixed_states, mixed_covariances, torch.stack(transitions, -3), torch.stack(noises, -3))
+        return predicted, pred_states, pred_covs
+
+    def step(self, z, R, mask, dt, is_init, state):
+        r = len(self.models)
+        dtype = z.dtype
+        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
+        init_probs = self.initial_probabilities.to(dtype).expand(*z.shape[:-2], r)
+        init_states = init_state[..., None, :].expand(*init_state.shape[:-1], r, 6)
+        init_covs = init_cov[..., None, :, :].expand(*init_cov.shape[:-2], r, 6, 6)
+        if keys.IMM_PROBABILITIES in state:
+            safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
+            c_bar, pred_states, pred_covs = self._mix_and_predict(
+                state[keys.IMM_PROBABILITIES], state[keys.IMM_STATE], state[keys.IMM_COVARIANCE], safe_dt
+            )
+            c_bar = torch.where(is_init[..., None], init_probs, c_bar)
+            states = torch.where(is_init[..., None, None], init_states, pred_states)
+            covs = torch.where(is_init[..., None, None, None], init_covs, pred_covs)
+        else:
+            c_bar, states, covs = init_probs, init_states, init_covs
+        prior_state, prior_cov = combine(c_bar, states, covs)
+
+        updates = mask & ~(used & is_init[..., None])
+        log_weights = c_bar.clamp_min(torch.finfo(dtype).tiny).log()
+        residuals, innovation_covs, log_likelihoods = [], [], []
+        for point in range(z.shape[-2]):
+            valid = updates[..., point]
+            z_point = z[..., point, :]
+            out = update(states, covs, z_point[..., None, :], R[..., point, None, :, :], valid[..., None])
+            # The mixture's predictive moments for this point, for NIS and its likelihood.
+            weights = log_weights.exp()
+            predicted_z, innovation_cov = combine(weights, states[..., :4], out["innovation_covariance"])
+            residuals.append(torch.where(valid[..., None], z_point - predicted_z, torch.zeros_like(z_point)))
+            innovation_covs.append(innovation_cov)
+            joint = log_weights + out["log_likelihood"]
+            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), torch.zeros_like(joint[..., 0])))
+            log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
+            states, covs = out["state"], out["covariance"]
+        probabilities = log_weights.exp()
+        posterior_state, posterior_cov = combine(probabilities, states, covs)
+        return {
+            keys.PRIOR_STATE: prior_state,
+            keys.PRIOR_COVARIANCE: prior_cov,
+            keys.POSTERIOR_STATE: posterior_state,
+            keys.POSTERIOR_COVARIANCE: posterior_cov,
+            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
+            keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
+            keys.INNOVATION_COVARIANCE: torch.stack(innovation_covs, -3),
+            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, -1),
+            keys.INNOVATION_MASK: updates,
+            keys.IMM_PRIOR_PROBABILITIES: c_bar,
+            keys.IMM_PROBABILITIES: probabilities,
+            keys.IMM_STATE: states,
+            keys.IMM_COVARIANCE: covs,
+        }
+
+
+def combine(weights: Tensor, means: Tensor, covariances: Tensor) -> tuple[Tensor, Tensor]:
+    """Moment-match a Gaussian mixture: ``Σ w_j x_j`` and ``Σ w_j (P_j + (x_j-x)(x_j-x)ᵀ)``.
+
+    ``weights [*B, r]``, ``means [*B, r, d]``, ``covariances [*B, r, d, d]``.
+    """
+    mean = torch.einsum("...j,...jd->...d", weights, means)
+    spread = means - mean[..., None, :]
+    covariance = torch.einsum("...j,...jde->...de", weights, covariances + spread[..., :, None] * spread[..., None, :])
+    return mean, symmetrise(covariance)

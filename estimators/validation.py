@@ -1,0 +1,72 @@
+"""Cheap checks of one step's inputs, with errors that name the key and what was expected.
+
+Every estimator runs them in ``forward`` unless it was built with ``validate=False`` (the
+hot path of a benchmark or a trusted pipeline).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from estimators import keys
+
+
+def _fail(key, message: str):
+    raise ValueError(f"key {key!r}: {message}")
+
+
+def check_step_inputs(td: TensorDictBase, state_keys: Sequence = ()) -> None:
+    """Raise ``ValueError`` naming the key if one step's inputs break the schema.
+
+    Checks presence, shapes and dtypes of the step keys; finite ``z`` at real points; a
+    symmetric positive definite ``R`` at real points; ``dt > 0`` and finite on steps that
+    do not start a track; at least one real point on steps that do; and, where any track
+    continues, the estimator's recurrent ``state_keys`` from the previous step.
+    """
+    for key in keys.STEP_INPUT_KEYS:
+        if td.get(key, None) is None:
+            _fail(key, f"missing; one step needs {[k for k in keys.STEP_INPUT_KEYS]}")
+    z, R, mask = td.get(keys.MEASUREMENT_Z), td.get(keys.MEASUREMENT_R), td.get(keys.MEASUREMENT_MASK)
+    dt, is_init = td.get(keys.DT), td.get(keys.IS_INIT)
+    if z.ndim < 2 or z.shape[-1] != keys.MEASUREMENT_DIM:
+        _fail(keys.MEASUREMENT_Z, f"shape {tuple(z.shape)}, expected [*B, P, {keys.MEASUREMENT_DIM}]")
+    batch, n_points = z.shape[:-2], z.shape[-2]
+    if not z.is_floating_point():
+        _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected a floating dtype")
+    expected = {
+        keys.MEASUREMENT_R: ((*batch, n_points, 4, 4), z.dtype),
+        keys.MEASUREMENT_MASK: ((*batch, n_points), torch.bool),
+        keys.DT: (tuple(batch), z.dtype),
+        keys.IS_INIT: ((*batch, 1), torch.bool),
+    }
+    for key, (shape, dtype) in expected.items():
+        value = td.get(key)
+        if tuple(value.shape) != tuple(shape):
+            _fail(key, f"shape {tuple(value.shape)}, expected {tuple(shape)} (z has {tuple(z.shape)})")
+        if value.dtype != dtype:
+            _fail(key, f"dtype {value.dtype}, expected {dtype}")
+    if not torch.isfinite(z[mask]).all():
+        _fail(keys.MEASUREMENT_Z, "non-finite value at a real (unmasked) point")
+    real_R = R[mask]
+    if real_R.numel():
+        if not torch.isfinite(real_R).all():
+            _fail(keys.MEASUREMENT_R, "non-finite value at a real (unmasked) point")
+        if not torch.allclose(real_R, real_R.mT, rtol=1e-5, atol=1e-8 * real_R.abs().amax().item()):
+            _fail(keys.MEASUREMENT_R, "not symmetric at a real point; expected a covariance")
+        if (torch.linalg.cholesky_ex(real_R).info != 0).any():
+            _fail(keys.MEASUREMENT_R, "not positive definite at a real point; expected a covariance")
+    starts = is_init[..., 0]
+    continues = ~starts
+    if continues.any():
+        dt_c = dt[continues]
+        if not (torch.isfinite(dt_c) & (dt_c > 0)).all():
+            _fail(keys.DT, f"must be > 0 and finite on steps that continue a track, got min {dt_c.min().item()}")
+        for key in state_keys:
+            if td.get(key, None) is None:
+                _fail(key, "missing: a track continues (is_init false) but the estimator's state from "
+                      "the previous step is absent; start every track with is_init true, or use rollout()")
+    if starts.any() and not mask[starts].any(-1).all():
+        _fail(keys.MEASUREMENT_MASK, "a step with is_init true has no real point to start the track from")
