@@ -26,6 +26,12 @@ class Estimator(TensorDictModuleBase):
 
     Args:
         validate: check every step's inputs (cheap; switch off for a trusted hot path).
+        float64_fallback: in lower precision, recompute in float64 the tracks whose
+            posterior covariance is not Cholesky-factorable, and cast back. A float32
+            covariance cannot represent a condition number beyond ~1e7, which a diffuse
+            prior (P0 = 1e4·I) meeting precise measurements (R ~ 1e-6) reaches for a step;
+            the recomputed posterior is well conditioned again. Costs one 6x6 Cholesky per
+            step when nothing fails.
 
     Subclasses set ``state_keys`` (the outputs the next step reads back) and
     ``extra_out_keys`` (their own outputs beyond the shared ones), and implement
@@ -35,9 +41,10 @@ class Estimator(TensorDictModuleBase):
     state_keys: tuple = ()
     extra_out_keys: tuple = ()
 
-    def __init__(self, validate: bool = True) -> None:
+    def __init__(self, validate: bool = True, float64_fallback: bool = True) -> None:
         super().__init__()
         self.validate = validate
+        self.float64_fallback = float64_fallback
         self.in_keys = [*keys.STEP_INPUT_KEYS, *self.state_keys]
         out = [*keys.COMMON_OUTPUT_KEYS]
         out += [k for k in (*self.extra_out_keys, *self.state_keys) if k not in out]
@@ -87,14 +94,34 @@ class Estimator(TensorDictModuleBase):
         if self.validate:
             check_step_inputs(tensordict, state_keys)
         state = {k: tensordict.get(k) for k in state_keys if tensordict.get(k, None) is not None}
-        outputs = self.step(
+        inputs = (
             tensordict.get(keys.MEASUREMENT_Z),
             tensordict.get(keys.MEASUREMENT_R),
             tensordict.get(keys.MEASUREMENT_MASK),
             tensordict.get(keys.DT),
             tensordict.get(keys.IS_INIT)[..., 0],
-            state,
         )
+        outputs = self.step(*inputs, state)
+        if self.float64_fallback and inputs[0].dtype != torch.float64:
+            outputs = self._recompute_unfactorable(inputs, state, outputs)
         for key, value in outputs.items():
             tensordict.set(key, value)
         return tensordict
+
+    def _recompute_unfactorable(self, inputs: tuple, state: dict, outputs: dict) -> dict:
+        """Redo, in float64, the step of the tracks whose posterior is not factorable."""
+        bad = torch.linalg.cholesky_ex(outputs[keys.POSTERIOR_COVARIANCE]).info != 0
+        if not bad.any():
+            return outputs
+
+        def widen(t: Tensor) -> Tensor:
+            t = t[bad]
+            return t.double() if t.is_floating_point() else t
+
+        redo = self.step(*(widen(t) for t in inputs), {k: widen(v) for k, v in state.items()})
+        repaired = {}
+        for key, value in outputs.items():
+            value = value.clone()
+            value[bad] = redo[key].to(value.dtype)
+            repaired[key] = value
+        return repaired

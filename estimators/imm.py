@@ -75,6 +75,7 @@ class IMM(Estimator):
             softmax of logits keeps it a Markov matrix).
         initial_acceleration_std: prior acceleration std at a track's start (m/s²).
         validate: check each step's inputs.
+        float64_fallback: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> from estimators import IMM, rollout
@@ -95,8 +96,9 @@ class IMM(Estimator):
         learnable_transition: bool = False,
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
+        float64_fallback: bool = True,
     ) -> None:
-        super().__init__(validate=validate)
+        super().__init__(validate=validate, float64_fallback=float64_fallback)
         self.models = nn.ModuleList(models if models is not None else default_models())
         r = len(self.models)
         if r == 0:
@@ -105,9 +107,10 @@ class IMM(Estimator):
         _check_probabilities("transition", transition, (r, r))
         initial = torch.full((r,), 1.0 / r, dtype=torch.float64) if initial_probabilities is None else torch.as_tensor(initial_probabilities, dtype=torch.float64)
         _check_probabilities("initial_probabilities", initial, (r,))
-        # log p_ij; zeros become -inf and stay exactly zero under the softmax.
-        self.transition_logits = nn.Parameter(transition.log().float(), requires_grad=learnable_transition)
-        self.register_buffer("initial_probabilities", initial.float())
+        # log p_ij; zeros become -inf and stay exactly zero under the softmax. Kept in float64
+        # (cast where used) so a float64 run sees the configured numbers exactly.
+        self.transition_logits = nn.Parameter(transition.log(), requires_grad=learnable_transition)
+        self.register_buffer("initial_probabilities", initial)
         if not initial_acceleration_std > 0:
             raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
         self.initial_acceleration_std = float(initial_acceleration_std)

@@ -102,6 +102,7 @@ class KalmanFilter(Estimator):
         motion: the motion model (default: :class:`~estimators.motion.ConstantAcceleration`).
         initial_acceleration_std: prior std of the acceleration at a track's start (m/s²).
         validate: check each step's inputs.
+        float64_fallback: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> import torch
@@ -125,8 +126,9 @@ class KalmanFilter(Estimator):
         motion: MotionModel | None = None,
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
+        float64_fallback: bool = True,
     ) -> None:
-        super().__init__(validate=validate)
+        super().__init__(validate=validate, float64_fallback=float64_fallback)
         self.motion = motion if motion is not None else ConstantAcceleration()
         if not initial_acceleration_std > 0:
             raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")

@@ -62,6 +62,28 @@ IMM_STATE = ("imm", "state")  # [*B, r, 6] model-matched posterior states
 IMM_COVARIANCE = ("imm", "covariance")  # [*B, r, 6, 6] model-matched posterior covariances
 IMM_PRIOR_PROBABILITIES = ("imm", "prior_probabilities")  # [*B, r] c-bar (predicted mu)
 
+# --- KalmanNet (estimators/kalmannet.py) ---------------------------------------------
+# The three GRU hidden states (architecture #2): vec(Q) [*B, 36], vec(Sigma) [*B, 36],
+# vec(S) [*B, 16] for m = 6, n = 4.
+KALMANNET_HIDDEN_Q = ("kalmannet", "hidden_q")
+KALMANNET_HIDDEN_SIGMA = ("kalmannet", "hidden_sigma")
+KALMANNET_HIDDEN_S = ("kalmannet", "hidden_s")
+# What features F1-F4 of the next update need, all as of the last *update* (a missed step
+# or masked point leaves them as they are): x^+ after it, x^+ before it, its prior x^-,
+# and its measurement z. [*B, 6], [*B, 6], [*B, 6], [*B, 4].
+KALMANNET_LAST_POSTERIOR = ("kalmannet", "last_posterior")
+KALMANNET_PREVIOUS_POSTERIOR = ("kalmannet", "previous_posterior")
+KALMANNET_LAST_PRIOR = ("kalmannet", "last_prior")
+KALMANNET_LAST_MEASUREMENT = ("kalmannet", "last_measurement")
+# The learned gain of each sequential update, [*B, P, 6, 4] (zero where no update).
+KALMANNET_GAIN = ("kalmannet", "gain")
+# [*B] bool: the posterior covariance's known block (the 4x4 observed block HKR, after
+# symmetrising) is positive definite. False where it is not, and where nothing is known.
+KALMANNET_COVARIANCE_VALID = ("kalmannet", "covariance_valid")
+# [*B, P] bool: the update's implied S = (I - HK)^-1 R is positive definite (False where
+# no update happened); where False the log-likelihood is NaN.
+KALMANNET_INNOVATION_VALID = ("kalmannet", "innovation_valid")
+
 STEP_INPUT_KEYS = (MEASUREMENT_Z, MEASUREMENT_R, MEASUREMENT_MASK, DT, IS_INIT)
 COMMON_OUTPUT_KEYS = (
     PRIOR_STATE,

@@ -59,7 +59,8 @@ class MotionModel(nn.Module):
         super().__init__()
         if not noise_std > 0 or not math.isfinite(noise_std):
             raise ValueError(f"noise_std must be positive and finite, got {noise_std}")
-        self.log_noise_std = nn.Parameter(torch.tensor(math.log(noise_std)), requires_grad=learnable)
+        # float64 (cast where used), so float64 runs see the configured number exactly.
+        self.log_noise_std = nn.Parameter(torch.tensor(math.log(noise_std), dtype=torch.float64), requires_grad=learnable)
 
     @property
     def noise_std(self) -> Tensor:
