@@ -1,0 +1,85 @@
+"""``kalmanbench data simulate|convert``: make or convert a RadarScenes-layout dataset.
+
+Example:
+    >>> main(["simulate", "/tmp/sim", "--preset", "smoke", "--seed", "0"])  # doctest: +SKIP
+    0
+    >>> main(["convert", "/tmp/sim", "/tmp/clusters", "--workers", "2"])    # doctest: +SKIP
+    0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from datamodules.convert import convert_dataset
+from datamodules.layout import RadarNoise
+from datamodules.radarscenes import RadarScenesFormatError
+from datamodules.simulate import PRESETS, simulate_dataset
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="kalmanbench data", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    sim = commands.add_parser("simulate", help="write a simulated dataset in the RadarScenes layout")
+    sim.add_argument("out", help="dataset root to create")
+    sim.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    sim.add_argument("--seed", type=int, default=0)
+    conv = commands.add_parser("convert", help="RadarScenes layout -> Parquet windows of radar clusters")
+    conv.add_argument("src", help="RadarScenes root (folder with sequences.json, or its parent)")
+    conv.add_argument("dst", help="output folder")
+    conv.add_argument("--workers", type=int, default=1)
+    conv.add_argument("--window", type=int, default=100, help="K, steps per window")
+    conv.add_argument("--frame", choices=("sequence", "car"), default="sequence")
+    conv.add_argument("--tail", choices=("drop", "pad"), default="drop", help="a track's last window shorter than K")
+    conv.add_argument("--min-tail", type=int, default=10, help="with --tail pad: fewest steps of a padded window")
+    conv.add_argument("--velocity-covariance", choices=("per_point", "shared"), default="per_point")
+    conv.add_argument("--no-residual-inflation", action="store_true",
+                      help="keep the Doppler std even when a cluster's fit residuals are larger")
+    conv.add_argument("--yaw-rate-std", type=float, default=0.1,
+                      help="rad/s: target yaw-rate prior for the velocity covariance's rotation term")
+    conv.add_argument("--sequence", action="append", dest="sequences", help="convert only this sequence (repeatable)")
+    conv.add_argument("--ground-truth", dest="ground_truth_dir", help="folder of <sequence>.parquet ground truth")
+    noise = RadarNoise()
+    conv.add_argument("--range-std", type=float, help=f"m (default: simulator's record, else {noise.range_std})")
+    conv.add_argument("--azimuth-std-boresight", type=float, help="rad")
+    conv.add_argument("--azimuth-std-edge", type=float, help="rad")
+    conv.add_argument("--doppler-std", type=float, help="m/s")
+    conv.add_argument("--unobserved-velocity-std", type=float, help="m/s")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Run a data subcommand; returns the process exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "simulate":
+            start = time.perf_counter()
+            root = simulate_dataset(args.out, preset=args.preset, seed=args.seed)
+            print(f"simulated {args.preset} (seed {args.seed}) into {root} in {time.perf_counter() - start:.1f} s")
+            return 0
+        overrides = {k: getattr(args, k) for k in ("range_std", "azimuth_std_boresight", "azimuth_std_edge",
+                                                   "doppler_std", "unobserved_velocity_std") if getattr(args, k) is not None}
+        start = time.perf_counter()
+        manifest = convert_dataset(
+            args.src, args.dst, window=args.window, workers=args.workers, frame=args.frame, tail=args.tail,
+            min_tail=args.min_tail, noise=RadarNoise(**overrides) if overrides else None,
+            velocity_covariance=args.velocity_covariance, inflate_with_residuals=not args.no_residual_inflation,
+            yaw_rate_std=args.yaw_rate_std,
+            sequences=args.sequences, ground_truth_dir=args.ground_truth_dir,
+        )
+        elapsed = time.perf_counter() - start
+        points = manifest["points"]
+        print(json.dumps({"windows": manifest["windows"], "points": points,
+                          "splits": {k: v["windows"] for k, v in manifest["splits"].items()}}, indent=1))
+        print(f"converted {points['read']} points in {elapsed:.1f} s ({points['read'] / max(elapsed, 1e-9):.3g} points/s)")
+        return 0
+    except (RadarScenesFormatError, FileExistsError, KeyError, ValueError) as err:
+        print(f"kalmanbench data {args.command}: error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,470 @@
+"""RadarScenes layout -> Parquet windows of radar clusters, following the paper's protocol.
+
+Per sequence (in parallel over sequences, one sequence in memory per worker):
+
+1. read and validate it (:mod:`datamodules.radarscenes`); NaN rows are counted;
+2. keep detections labelled CAR, LARGE_VEHICLE, TRUCK or BUS that carry a track_id;
+3. a cluster = one track in one scan (scene); sort by track, scan, compensated Doppler;
+4. per cluster: the b-point selection and the Doppler least-squares velocity with its
+   covariance (:mod:`datamodules.selection`); each point's R from polar noise;
+5. targets from the simulator's ground truth where it exists (linear interpolation of
+   the 100 Hz samples at the scan timestamp), else the cluster centroid (position only);
+6. windows of K consecutive scans of a track; a shorter tail is dropped (``tail="drop"``)
+   or padded to K with ``step_mask = False`` (``tail="pad"``, if >= ``min_tail`` steps).
+
+Each sequence becomes ``<dst>/<split>/<sequence>.parquet``, written under a temporary
+name and renamed; its counts and the conversion parameters ride in the file's metadata,
+so a finished file is self-describing and a rerun skips it. ``manifest.json`` is written
+(also atomically) once every sequence is done.
+
+Example:
+    >>> import tempfile
+    >>> from datamodules.simulate import simulate_dataset
+    >>> tmp = tempfile.mkdtemp()
+    >>> manifest = convert_dataset(simulate_dataset(tmp + "/sim", "smoke"), tmp + "/clusters", window=20)
+    >>> manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
+    True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from datamodules import geometry, layout, schema
+from datamodules.layout import RadarNoise
+from datamodules.radarscenes import RadarScenes, RadarScenesFormatError
+from datamodules.selection import MAX_POINTS, doppler_velocity, select_points
+
+WINDOW_ID_STRIDE = 1 << 24  # window_id = sequence_index * stride + window number in sequence
+_READ_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated", "x_cc", "y_cc",
+                "x_seq", "y_seq", "track_id", "label_id")
+DROP_REASONS = ("nan", "not_in_scene", "static", "other_label", "vehicle_without_track", "short_track_or_tail")
+
+
+@dataclass(frozen=True)
+class ConvertOptions:
+    """Parameters of a conversion (all recorded in the manifest and each file)."""
+
+    window: int = 100
+    frame: str = "sequence"
+    tail: str = "drop"
+    min_tail: int = 10
+    labels: tuple[int, ...] = tuple(int(label) for label in layout.ROAD_VEHICLE_LABELS)
+    noise: RadarNoise = field(default_factory=RadarNoise)
+    inflate_with_residuals: bool = True
+    # "per_point": every point carries the cluster's velocity covariance (the paper's b
+    # sequential updates); "shared": it is multiplied by n_points so the b updates
+    # together carry the cluster's velocity information once.
+    velocity_covariance: str = "per_point"
+    # A rotating body's Doppler profile is that of a translation by v_c - omega x d (d:
+    # sensor -> object centre), so the fitted velocity errs by omega * range across the
+    # line of sight. That error enters the tangential variance as (yaw_rate_std * range)^2.
+    yaw_rate_std: float = 0.1
+
+    def validate(self):
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+        if self.frame not in ("sequence", "car"):
+            raise ValueError(f"frame must be 'sequence' or 'car', got {self.frame!r}")
+        if self.tail not in ("drop", "pad"):
+            raise ValueError(f"tail must be 'drop' or 'pad', got {self.tail!r}")
+        if self.velocity_covariance not in ("per_point", "shared"):
+            raise ValueError(f"velocity_covariance must be 'per_point' or 'shared', got {self.velocity_covariance!r}")
+        if self.yaw_rate_std < 0:
+            raise ValueError(f"yaw_rate_std must be >= 0, got {self.yaw_rate_std}")
+        if not 1 <= self.min_tail <= self.window:
+            raise ValueError(f"min_tail must be within 1..window, got {self.min_tail}")
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["noise"] = self.noise.to_dict()
+        out["labels"] = list(self.labels)
+        return out
+
+    def fingerprint(self) -> str:
+        text = json.dumps({"schema_version": schema.SCHEMA_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def split_of(category: str) -> str:
+    """The Parquet split of a sequences.json category (train, validation, eight, follow, ...)."""
+    return "".join(ch if ch.isalnum() or ch in "_-" else "_" for ch in category) or "unknown"
+
+
+def _ground_truth(path, frame_tracks: np.ndarray):
+    """Ground-truth rows of the given tracks, sorted by (track code, timestamp)."""
+    table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"])
+    track = np.array(table.column("track_id").to_pylist(), dtype="S") if table.num_rows else np.zeros(0, "S1")
+    code = np.searchsorted(frame_tracks, track)
+    code = np.minimum(code, max(len(frame_tracks) - 1, 0))
+    known = (frame_tracks[code] == track) if len(frame_tracks) else np.zeros(len(track), bool)
+    cols = {k: table.column(k).to_numpy() for k in ("timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre")}
+    cols = {k: v[known] for k, v in cols.items()}
+    code = code[known]
+    order = np.lexsort((cols["timestamp"], code))
+    return code[order], {k: v[order] for k, v in cols.items()}
+
+
+def _interpolate_truth(gt_code, gt, step_code, step_time):
+    """Linear interpolation of the ground truth at each step; ``found`` where bracketed."""
+    n = len(step_code)
+    state = np.zeros((n, 6))
+    manoeuvre = np.full(n, -1, dtype=np.int8)
+    if len(gt_code) == 0 or n == 0:
+        return state, manoeuvre, np.zeros(n, bool)
+    t0 = min(int(gt["timestamp"].min()), int(step_time.min()))
+    gt_key = gt_code.astype(np.int64) * (1 << 40) + (gt["timestamp"] - t0)
+    key = step_code.astype(np.int64) * (1 << 40) + (step_time - t0)
+    hi = np.clip(np.searchsorted(gt_key, key, side="left"), 1, len(gt_key) - 1)
+    lo = hi - 1
+    exact = gt_key[np.minimum(hi, len(gt_key) - 1)] == key
+    lo = np.where(exact, hi, lo)
+    found = (gt_code[lo] == step_code) & (gt_code[hi] == step_code) & (gt_key[lo] <= key) & (key <= gt_key[hi])
+    span = (gt["timestamp"][hi] - gt["timestamp"][lo]).astype(np.float64)
+    w = np.where(span > 0, (step_time - gt["timestamp"][lo]) / np.where(span > 0, span, 1.0), 0.0)
+    for j, k in enumerate(("x", "y", "vx", "vy", "ax", "ay")):
+        state[:, j] = (1.0 - w) * gt[k][lo] + w * gt[k][hi]
+    manoeuvre = np.where(found, np.where(w < 0.5, gt["manoeuvre"][lo], gt["manoeuvre"][hi]), -1).astype(np.int8)
+    return state, manoeuvre, found
+
+
+def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, options: ConvertOptions):
+    """Convert one sequence into a table of windows and its counts.
+
+    Returns:
+        ``(table, stats)``; ``stats["points"]`` accounts for every radar row:
+        ``read == kept + sum(dropped.values())``.
+    """
+    options.validate()
+    seq = dataset.read_sequence(name, fields=_READ_FIELDS)
+    radar = seq.radar
+    split = split_of(seq.category)
+    label, track = radar["label_id"], radar["track_id"]
+    vehicle = np.isin(label, np.array(options.labels, dtype=label.dtype))
+    has_track = track != b""
+    dropped = {
+        "nan": seq.nan_rows, "not_in_scene": seq.unscened_rows,
+        "static": int((label == int(layout.Label.STATIC)).sum()),
+        "other_label": int((~vehicle & (label != int(layout.Label.STATIC))).sum()),
+        "vehicle_without_track": int((vehicle & ~has_track).sum()),
+    }
+    rows = np.flatnonzero(vehicle & has_track)
+    track_names, track_index = np.unique(track[rows], return_inverse=True)
+    scene = seq.row_scene[rows]
+    vr = radar["vr_compensated"][rows]
+    order = np.lexsort((rows, vr, scene, track_index))
+    rows, track_index, scene, vr = rows[order], track_index[order], scene[order], vr[order]
+    n_det = len(rows)
+    cluster_key = track_index.astype(np.int64) * (len(seq.scenes) + 1) + scene
+    new_cluster = np.r_[True, cluster_key[1:] != cluster_key[:-1]] if n_det else np.zeros(0, bool)
+    starts = np.flatnonzero(new_cluster)
+    counts = np.diff(np.r_[starts, n_det])
+    n_clusters = len(starts)
+    c_track, c_scene = track_index[starts], scene[starts]
+
+    # Geometry of every candidate detection in the tracking frame.
+    mounts = np.array([dataset.mountings[k] for k in sorted(dataset.mountings)])
+    sensor = radar["sensor_id"][rows].astype(np.int64)
+    phi = radar["azimuth_sc"][rows] + mounts[sensor - 1, 2]
+    odo = seq.odometry
+    oi = seq.scenes.odometry_index[c_scene]
+    ego_x, ego_y, ego_yaw = odo["x_seq"][oi], odo["y_seq"][oi], odo["yaw_seq"][oi]
+    if options.frame == "sequence":
+        px, py = radar["x_seq"][rows], radar["y_seq"][rows]
+        angle = phi + np.repeat(ego_yaw, counts)
+    else:
+        px, py = radar["x_cc"][rows], radar["y_cc"][rows]
+        angle = phi
+    noise = options.noise
+    rng_ = radar["range_sc"][rows]
+    pos_cov = geometry.polar_position_covariance(rng_, angle, noise.range_std, noise.azimuth_std(radar["azimuth_sc"][rows]))
+
+    # Selection, velocity, covariances.
+    if n_clusters:
+        fit = doppler_velocity(angle, vr, starts, counts, noise.doppler_std, noise.unobserved_velocity_std,
+                               options.inflate_with_residuals)
+        offsets, n_raw = select_points(counts)
+    else:
+        fit = None
+        offsets, n_raw = np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    chosen = offsets >= 0
+    index = np.where(chosen, starts[:, None] + offsets, 0)
+    z = np.zeros((n_clusters, MAX_POINTS, 4))
+    R = np.zeros((n_clusters, MAX_POINTS, 4, 4))
+    z[:, :3, 0] = np.where(chosen, px[index], 0.0)
+    z[:, :3, 1] = np.where(chosen, py[index], 0.0)
+    for a, b, comp in ((0, 0, 0), (0, 1, 1), (1, 1, 2)):
+        R[:, :3, a, b] = np.where(chosen, pos_cov[comp][index], 0.0)
+    has_mean = n_raw > 1
+    m = np.maximum(n_raw, 1)[:, None]
+    slot = np.minimum(n_raw, 3)  # the mean goes right after the raw points
+    cl = np.arange(n_clusters)
+    mean_xy = z[:, :3, :2].sum(axis=1) / m
+    mean_cov = R[:, :3, :2, :2].sum(axis=1) / (m * m)[:, :, None]
+    z[cl[has_mean], slot[has_mean], :2] = mean_xy[has_mean]
+    R[cl[has_mean], slot[has_mean], :2, :2] = mean_cov[has_mean]
+    R[:, :, 1, 0] = R[:, :, 0, 1]
+    n_points = n_raw + has_mean
+    point_mask = np.arange(MAX_POINTS)[None, :] < n_points[:, None]
+    if n_clusters:
+        mean_c = np.add.reduceat(np.cos(angle), starts)
+        mean_s = np.add.reduceat(np.sin(angle), starts)
+        norm = np.maximum(np.hypot(mean_c, mean_s), 1e-12)
+        tangent = np.stack([-mean_s / norm, mean_c / norm], axis=1)
+        rotation_var = (options.yaw_rate_std * np.add.reduceat(rng_, starts) / counts) ** 2
+        vel_cov = fit.covariance + rotation_var[:, None, None] * tangent[:, :, None] * tangent[:, None, :]
+        vel_cov = vel_cov * (n_points[:, None, None] if options.velocity_covariance == "shared" else 1.0)
+        z[:, :, 2:] = np.where(point_mask[:, :, None], fit.velocity[:, None, :], 0.0)
+        R[:, :, 2:, 2:] = np.where(point_mask[:, :, None, None], vel_cov[:, None, :, :], 0.0)
+    # Unused slots get R = I so a batched Cholesky never meets a zero matrix.
+    R[~point_mask] = np.eye(4)
+
+    # Targets: ground truth where it exists, else the centroid (position only).
+    step_time = seq.scenes.timestamp[c_scene]
+    target = np.zeros((n_clusters, 6))
+    target_mask = np.zeros((n_clusters, 6), bool)
+    source = np.full(n_clusters, schema.TARGET_CENTROID, np.int8)
+    manoeuvre = np.full(n_clusters, -1, np.int8)
+    found = np.zeros(n_clusters, bool)
+    gt_path = dataset.ground_truth_path(name)
+    if gt_path is not None and n_clusters:
+        gt_code, gt = _ground_truth(gt_path, track_names)
+        truth, manoeuvre, found = _interpolate_truth(gt_code, gt, c_track, step_time)
+        if options.frame == "car":
+            truth[:, 0], truth[:, 1] = geometry.sequence_to_car(truth[:, 0], truth[:, 1], ego_x, ego_y, ego_yaw)
+            truth[:, 2], truth[:, 3] = geometry.rotate(truth[:, 2], truth[:, 3], -ego_yaw)
+            truth[:, 4], truth[:, 5] = geometry.rotate(truth[:, 4], truth[:, 5], -ego_yaw)
+        target[found] = truth[found]
+        target_mask[found] = True
+        source[found] = schema.TARGET_GROUND_TRUTH
+    if n_clusters:
+        centroid = np.stack([np.add.reduceat(px, starts), np.add.reduceat(py, starts)], axis=1) / counts[:, None]
+        target[~found, :2] = centroid[~found]
+        target_mask[~found, :2] = True
+    if options.frame == "sequence":
+        tcx, tcy = geometry.sequence_to_car(target[:, 0], target[:, 1], ego_x, ego_y, ego_yaw)
+    else:
+        tcx, tcy = target[:, 0], target[:, 1]
+    target_range = np.hypot(tcx, tcy)
+
+    # Windows of K consecutive steps of a track.
+    K = options.window
+    track_first = np.searchsorted(c_track, np.arange(len(track_names)))
+    track_len = np.bincount(c_track, minlength=len(track_names))
+    pos = np.arange(n_clusters) - track_first[c_track]
+    if options.tail == "drop":
+        n_win = track_len // K
+    else:
+        n_win = track_len // K + (track_len % K >= options.min_tail)
+    win_track = np.repeat(np.arange(len(track_names)), n_win)
+    win_in_track = np.arange(len(win_track)) - np.repeat(np.cumsum(n_win) - n_win, n_win)
+    win_first = track_first[win_track] + win_in_track * K
+    win_len = np.minimum(track_len[win_track] - win_in_track * K, K)
+    keep = pos < n_win[c_track] * K if n_clusters else np.zeros(0, bool)
+    keep_det = np.repeat(keep, counts)
+    dropped["short_track_or_tail"] = int((~keep_det).sum())
+    n_rows = len(win_track) * K
+    row_step = np.tile(np.arange(K), len(win_track))
+    row_win = np.repeat(np.arange(len(win_track)), K)
+    real = row_step < win_len[row_win]
+    src = np.where(real, win_first[row_win] + row_step, win_first[row_win] + win_len[row_win] - 1)
+    src = src.astype(np.int64)
+
+    def take(values, fill):
+        out = values[src] if n_rows else values[:0]
+        if n_rows and not real.all():
+            out = out.copy()
+            out[~real] = fill
+        return out
+
+    timestamp = step_time[src] if n_rows else np.zeros(0, np.int64)
+    dt = np.zeros(n_rows, np.float64)
+    if n_rows:
+        dt[1:] = (timestamp[1:] - timestamp[:-1]) * 1e-6
+        dt[(row_step == 0) | ~real] = 0.0
+    eye = np.broadcast_to(np.eye(4), (MAX_POINTS, 4, 4))
+    label_of_cluster = label[rows[starts]] if n_clusters else np.zeros(0, np.int8)
+    sensor_of_cluster = radar["sensor_id"][rows[starts]] if n_clusters else np.zeros(0, np.int8)
+    window_id = sequence_index * WINDOW_ID_STRIDE + row_win
+    if len(win_track) >= WINDOW_ID_STRIDE:
+        raise ValueError(f"{name}: {len(win_track)} windows exceed the window_id stride {WINDOW_ID_STRIDE}")
+    track_str = track_names.astype(str) if len(track_names) else np.zeros(0, str)
+    columns = {
+        "window_id": window_id.astype(np.int64),
+        "split": np.full(n_rows, split, dtype=object) if n_rows else [],
+        "sequence": np.full(n_rows, name, dtype=object) if n_rows else [],
+        "track_id": track_str[c_track[src]].astype(object) if n_rows else [],
+        "step": row_step.astype(np.int32), "timestamp": timestamp.astype(np.int64), "dt": dt.astype(np.float32),
+        "is_init": row_step == 0, "step_mask": real,
+        "n_points": take(n_points, 0).astype(np.int8), "cluster_size": take(counts, 0).astype(np.int16),
+        "z": take(z, 0.0).astype(np.float32), "R": take(R, eye).astype(np.float32),
+        "point_mask": take(point_mask, False), "target_state": take(target, 0.0).astype(np.float32),
+        "target_mask": take(target_mask, False), "target_range": take(target_range, 0.0).astype(np.float32),
+        "target_source": take(source, schema.TARGET_NONE), "manoeuvre": take(manoeuvre, -1),
+        "velocity_rank": take(fit.rank if fit else np.zeros(0, np.int8), 0),
+        "sensor_id": take(sensor_of_cluster, 0).astype(np.int8), "label_id": take(label_of_cluster, -1).astype(np.int8),
+        "ego_x": take(ego_x, np.nan), "ego_y": take(ego_y, np.nan), "ego_yaw": take(ego_yaw, np.nan).astype(np.float32),
+        "ego_speed": take(odo["vx"][oi], np.nan).astype(np.float32),
+        "ego_yaw_rate": take(odo["yaw_rate"][oi], np.nan).astype(np.float32),
+    }
+    kept = int(keep_det.sum())
+    stats = {
+        "sequence": name, "split": split, "sequence_index": sequence_index,
+        "points": {"read": seq.rows_total, "kept": kept, "dropped": dropped,
+                   "selected": int(n_points[keep].sum()) if n_clusters else 0},
+        "tracks": {"vehicle_tracks": int(len(track_names)), "with_windows": int((n_win > 0).sum())},
+        "clusters": {"all": int(n_clusters), "in_windows": int(keep.sum())},
+        "windows": int(len(win_track)), "steps": int(real.sum()), "padded_steps": int((~real).sum()),
+        "targets": {"ground_truth": int((found & keep).sum()), "centroid": int((~found & keep).sum())},
+    }
+    table = schema.build_table(columns, metadata={
+        b"kalmanbench.stats": json.dumps(stats).encode(),
+        b"kalmanbench.params": options.fingerprint().encode(),
+    })
+    return table, stats
+
+
+def _sequence_file(dst: Path, split: str, name: str) -> Path:
+    return dst / split / f"{name}.parquet"
+
+
+def _finished_stats(path: Path, fingerprint: str):
+    """Stats of a finished file, or an error if it was made with other parameters."""
+    try:
+        metadata = pq.read_schema(path).metadata or {}
+    except Exception as err:  # a finished file that cannot be read was damaged after the fact
+        raise RadarScenesFormatError(path, "<file>", "a readable Parquet file from an earlier run", str(err)) from err
+    if metadata.get(b"kalmanbench.params", b"").decode() != fingerprint:
+        raise ValueError(f"{path}: converted with other parameters (fingerprint "
+                         f"{metadata.get(b'kalmanbench.params', b'?').decode()} != {fingerprint}); use a new DST")
+    return json.loads(metadata[b"kalmanbench.stats"])
+
+
+def _convert_one(job):
+    root, gt_dir, dst, name, index, options = job
+    dataset = RadarScenes(root, ground_truth_dir=gt_dir)
+    split = split_of(dataset.sequences[name])
+    path = _sequence_file(Path(dst), split, name)
+    if path.is_file():
+        return _finished_stats(path, options.fingerprint())
+    table, stats = convert_sequence(dataset, name, index, options)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(table, tmp, row_group_size=max(options.window, 1) * 2048)
+    os.replace(tmp, path)
+    return stats
+
+
+def _noise_for(dataset: RadarScenes, options: ConvertOptions, noise_given: bool) -> tuple[ConvertOptions, str]:
+    if noise_given:
+        return options, "options"
+    if dataset.ground_truth_dir is not None:
+        meta_path = dataset.ground_truth_dir / layout.SIMULATION_JSON
+        if meta_path.is_file():
+            noise = json.loads(meta_path.read_text()).get("noise")
+            if noise:
+                return replace(options, noise=RadarNoise.from_dict(noise)), str(meta_path)
+    return options, "default"
+
+
+def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = "sequence", tail: str = "drop",
+                    min_tail: int = 10, noise: RadarNoise | None = None, velocity_covariance: str = "per_point",
+                    inflate_with_residuals: bool = True, yaw_rate_std: float = 0.1, sequences=None,
+                    ground_truth_dir=None) -> dict:
+    """Convert a RadarScenes-layout dataset to Parquet windows; returns the manifest.
+
+    Resumable: finished sequence files are skipped (their counts are read back), so an
+    interrupted run rerun with the same parameters gives the same dataset.
+
+    Args:
+        src: dataset root (folder with sequences.json, or its parent).
+        dst: output folder.
+        window: K, steps per window.
+        workers: processes converting sequences in parallel.
+        frame: ``sequence`` (default) or ``car`` tracking frame.
+        tail: ``drop`` or ``pad`` a track's last window shorter than K.
+        min_tail: with ``pad``, the fewest steps a padded window may have.
+        noise: radar noise for R; default: the simulator's recorded noise if ``src`` is
+            simulated, else :class:`~datamodules.layout.RadarNoise` defaults.
+        velocity_covariance: ``per_point`` or ``shared`` (see :class:`ConvertOptions`).
+        yaw_rate_std: prior std of a target's yaw rate (rad/s) for the rotation term of
+            the velocity covariance (see :class:`ConvertOptions`); 0 disables it.
+        sequences: restrict to these sequence names (default all).
+
+    Example:
+        >>> manifest = convert_dataset("RadarScenes", "clusters", workers=2)  # doctest: +SKIP
+    """
+    dataset = RadarScenes(src, ground_truth_dir=ground_truth_dir)
+    options = ConvertOptions(window=window, frame=frame, tail=tail, min_tail=min_tail, noise=noise or RadarNoise(),
+                             inflate_with_residuals=inflate_with_residuals, velocity_covariance=velocity_covariance,
+                             yaw_rate_std=yaw_rate_std)
+    options.validate()
+    options, noise_source = _noise_for(dataset, options, noise is not None)
+    dst = Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    for stale in dst.glob("*/.*.tmp-*"):  # leftovers of a crashed run: never looked finished
+        stale.unlink()
+    all_names = dataset.sequence_names()
+    names = all_names if sequences is None else [n for n in all_names if n in set(sequences)]
+    missing = set(sequences or ()) - set(all_names)
+    if missing:
+        raise KeyError(f"{dataset.root / layout.SEQUENCES_JSON}: no sequences {sorted(missing)}")
+    gt_dir = str(dataset.ground_truth_dir) if dataset.ground_truth_dir else None
+    jobs = [(str(dataset.root), gt_dir, str(dst), n, all_names.index(n), options) for n in names]
+    if workers > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            results = list(pool.imap_unordered(_convert_one, jobs, chunksize=1))
+    else:
+        results = [_convert_one(job) for job in jobs]
+    results.sort(key=lambda s: s["sequence_index"])
+    manifest = _manifest(dataset, options, noise_source, results)
+    tmp = dst / f".manifest.json.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, dst / "manifest.json")
+    return manifest
+
+
+def _manifest(dataset: RadarScenes, options: ConvertOptions, noise_source: str, results: list[dict]) -> dict:
+    def total(path):
+        out = 0
+        for r in results:
+            value = r
+            for key in path:
+                value = value[key]
+            out += value
+        return out
+
+    splits: dict[str, dict] = {}
+    for r in results:
+        entry = splits.setdefault(r["split"], {"sequences": [], "windows": 0, "steps": 0, "points_kept": 0})
+        entry["sequences"].append(r["sequence"])
+        entry["windows"] += r["windows"]
+        entry["steps"] += r["steps"]
+        entry["points_kept"] += r["points"]["kept"]
+    return {
+        "schema_version": schema.SCHEMA_VERSION,
+        "source": str(dataset.root),
+        "mountings": {str(k): list(v) for k, v in dataset.mountings.items()},
+        "mounting_source": dataset.mounting_source,
+        "parameters": {**options.to_dict(), "points_per_step": MAX_POINTS, "noise_source": noise_source,
+                       "fingerprint": options.fingerprint(), "window_id": f"sequence_index * {WINDOW_ID_STRIDE} + n"},
+        "points": {
+            "read": total(("points", "read")), "kept": total(("points", "kept")),
+            "selected": total(("points", "selected")),
+            "dropped": {reason: total(("points", "dropped", reason)) for reason in DROP_REASONS},
+        },
+        "tracks": {"vehicle_tracks": total(("tracks", "vehicle_tracks")), "with_windows": total(("tracks", "with_windows"))},
+        "clusters": {"all": total(("clusters", "all")), "in_windows": total(("clusters", "in_windows"))},
+        "windows": total(("windows",)), "steps": total(("steps",)), "padded_steps": total(("padded_steps",)),
+        "targets": {"ground_truth": total(("targets", "ground_truth")), "centroid": total(("targets", "centroid"))},
+        "splits": splits,
+        "sequences": results,
+    }

@@ -1,0 +1,20 @@
+"""Shared fixtures: one smoke simulation and its conversion per test session."""
+
+from __future__ import annotations
+
+import pytest
+
+from datamodules.convert import convert_dataset
+from datamodules.simulate import simulate_dataset
+
+
+@pytest.fixture(scope="session")
+def smoke_root(tmp_path_factory):
+    return simulate_dataset(tmp_path_factory.mktemp("sim") / "smoke", preset="smoke", seed=0)
+
+
+@pytest.fixture(scope="session")
+def smoke_clusters(smoke_root, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("clusters") / "k20"
+    manifest = convert_dataset(smoke_root, dst, window=20)
+    return dst, manifest
