@@ -1,0 +1,164 @@
+"""Kalman filter and 4-model IMM throughput (track-steps/s) beside filterpy, with peak memory.
+
+Each configuration runs in a fresh subprocess so that its peak resident memory is its own.
+filterpy loops over tracks in Python, so its rate does not depend on N: it is measured on a
+subset of the same tracks and quoted per track-step.
+
+    python benchmarks/bench_filters.py                 # N = 1k, 10k, 100k; f32 and f64
+    python benchmarks/bench_filters.py --sizes 1000 --json out.json
+
+Prints a table and writes JSON (default benchmarks/results/filters.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+STEPS = 100
+N_POINTS = 1  # one 4-D point per step, the peers' setting (DESIGN.md "Speed")
+
+
+def make_estimator(name: str, dtype: torch.dtype, compile: bool):
+    from estimators import IMM, KalmanFilter
+
+    estimator = (KalmanFilter if name == "kf" else IMM)(validate=False)
+    estimator = estimator.to(dtype)
+    return estimator
+
+
+def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: bool) -> dict:
+    from estimators import rollout
+    from estimators.testing import random_sequence
+
+    torch.set_num_threads(torch.get_num_threads())
+    dtype = getattr(torch, dtype_name)
+    seq = random_sequence(batch=n_tracks, steps=STEPS, n_points=N_POINTS, dtype=dtype, seed=0, missed_probability=0.05)
+    estimator = make_estimator(name, dtype, compile)
+    with torch.no_grad():
+        rollout(estimator, seq[: min(n_tracks, 64), :5])  # warm-up
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            rollout(estimator, seq)
+            times.append(time.perf_counter() - start)
+    best = min(times)
+    return {
+        "impl": "kalmanbench",
+        "filter": name,
+        "dtype": dtype_name,
+        "n_tracks": n_tracks,
+        "seconds": best,
+        "track_steps_per_s": n_tracks * STEPS / best,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def run_filterpy(name: str, n_tracks: int) -> dict:
+    import numpy as np
+    from filterpy.kalman import IMMEstimator
+    from filterpy.kalman import KalmanFilter as FKF
+
+    from estimators import keys
+    from estimators.imm import default_models, uniform_transition
+    from estimators.motion import ConstantAcceleration
+    from estimators.testing import random_sequence
+
+    seq = random_sequence(batch=n_tracks, steps=STEPS, n_points=1, dtype=torch.float64, seed=0, missed_probability=0.0)
+    z = seq[keys.MEASUREMENT_Z][:, :, 0].numpy()
+    R = seq[keys.MEASUREMENT_R][:, :, 0].numpy()
+    dt = seq[keys.DT].numpy()
+    models = default_models() if name == "imm" else [ConstantAcceleration()]
+    models = [m.double() for m in models]
+    # F and Q precomputed outside the timed loop: the loop times filterpy's own work.
+    FQ = [[(F.numpy(), Q.numpy()) for F, Q in zip(*m(torch.from_numpy(dt).reshape(-1)))] for m in models]
+    H = np.hstack([np.eye(4), np.zeros((4, 2))])
+    start = time.perf_counter()
+    for b in range(n_tracks):
+        filters = []
+        for _ in models:
+            f = FKF(dim_x=6, dim_z=4)
+            f.x = np.concatenate([z[b, 0], np.zeros(2)])
+            f.P = np.diag([1.0, 1, 1, 1, 9, 9])
+            f.H = H
+            filters.append(f)
+        imm = IMMEstimator(filters, np.full(len(models), 1 / len(models)), np.array(uniform_transition(len(models)))) if name == "imm" else None
+        for t in range(1, STEPS):
+            i = b * STEPS + t
+            for f, fq in zip(filters, FQ):
+                f.F, f.Q = fq[i]
+                f.R = R[b, t]
+            if imm is None:
+                filters[0].predict()
+                filters[0].update(z[b, t])
+            else:
+                imm.predict()
+                imm.update(z[b, t])
+    seconds = time.perf_counter() - start
+    return {"impl": "filterpy", "filter": name, "dtype": "float64", "n_tracks": n_tracks, "seconds": seconds,
+            "track_steps_per_s": n_tracks * (STEPS - 1) / seconds}
+
+
+def child(args) -> None:
+    if args.impl == "filterpy":
+        result = run_filterpy(args.filter, args.n_tracks)
+    else:
+        result = run_ours(args.filter, args.n_tracks, args.dtype, args.repeats, args.compile)
+    print(json.dumps(result))
+
+
+def spawn(*argv: str) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", *argv], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--filters", nargs="+", default=["kf", "imm"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--filterpy-tracks", type=int, default=100, help="tracks filterpy loops over")
+    parser.add_argument("--compile", action="store_true", help="(reserved) torch.compile the step")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "filters.json")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--impl", default="ours", help=argparse.SUPPRESS)
+    parser.add_argument("--filter", default="kf", help=argparse.SUPPRESS)
+    parser.add_argument("--n-tracks", type=int, default=1000, help=argparse.SUPPRESS)
+    parser.add_argument("--dtype", default="float32", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        return child(args)
+
+    results = []
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+    print(f"{'filter':6} {'impl':12} {'dtype':8} {'N':>7} {'track-steps/s':>14} {'x filterpy':>11} {'peak RSS MB':>12}")
+    for name in args.filters:
+        reference = spawn("--impl", "filterpy", "--filter", name, "--n-tracks", str(args.filterpy_tracks))
+        results.append(reference)
+        print(f"{name:6} {'filterpy':12} {'float64':8} {'(loop)':>7} {reference['track_steps_per_s']:14,.0f} {1.0:11.1f} {'':>12}")
+        for dtype in args.dtypes:
+            for n in args.sizes:
+                r = spawn("--filter", name, "--n-tracks", str(n), "--dtype", dtype, "--repeats", str(args.repeats))
+                r["ratio_vs_filterpy"] = r["track_steps_per_s"] / reference["track_steps_per_s"]
+                results.append(r)
+                print(f"{name:6} {'kalmanbench':12} {dtype:8} {n:7d} {r['track_steps_per_s']:14,.0f} "
+                      f"{r['ratio_vs_filterpy']:11.1f} {r['peak_rss_mb']:12.0f}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"torch": torch.__version__, "threads": torch.get_num_threads(), "steps": STEPS, "results": results}
+    tmp = args.json.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.replace(args.json)
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
