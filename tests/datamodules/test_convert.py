@@ -1,0 +1,216 @@
+"""Conversion to Parquet windows: accounting, schema, masks, frames, targets, resumability."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from datamodules import convert as convert_module
+from datamodules import geometry, schema
+from datamodules.convert import DROP_REASONS, convert_dataset
+from datamodules.radarscenes import RadarScenes
+from datamodules.schema import as_arrays, read_split
+
+
+def _all(dst):
+    return {split: as_arrays(read_split(dst, split)) for split in schema.SPLITS}
+
+
+def test_every_point_is_accounted_for(smoke_root, smoke_clusters):
+    dst, manifest = smoke_clusters
+    points = manifest["points"]
+    assert set(points["dropped"]) == set(DROP_REASONS)
+    assert points["read"] == points["kept"] + sum(points["dropped"].values())
+    dataset = RadarScenes(smoke_root)
+    assert points["read"] == sum(dataset.read_sequence(n).rows_total for n in dataset.sequence_names())
+    for stats in manifest["sequences"]:
+        p = stats["points"]
+        assert p["read"] == p["kept"] + sum(p["dropped"].values())
+    arrays = _all(dst)
+    # Kept points are exactly the detections of the clusters written as real steps.
+    assert points["kept"] == sum(int(a["cluster_size"][a["step_mask"]].sum()) for a in arrays.values())
+    assert points["selected"] == sum(int(a["n_points"].sum()) for a in arrays.values())
+    assert manifest["windows"] == sum(len(np.unique(a["window_id"])) for a in arrays.values())
+    assert points["dropped"]["static"] > 0 and points["dropped"]["other_label"] > 0
+    assert json.loads((dst / "manifest.json").read_text()) == manifest
+
+
+def test_splits_keep_the_test_drives_apart(smoke_clusters):
+    dst, manifest = smoke_clusters
+    assert manifest["splits"]["eight"]["sequences"] == ["sequence_eight"]
+    assert manifest["splits"]["follow"]["sequences"] == ["sequence_follow"]
+    arrays = _all(dst)
+    train_val = set(arrays["train"]["sequence"]) | set(arrays["validation"]["sequence"])
+    assert not train_val & {"sequence_eight", "sequence_follow"}
+    assert set(arrays["train"]["sequence"]).isdisjoint(arrays["validation"]["sequence"])
+    ids = np.concatenate([a["window_id"] for a in arrays.values()])
+    assert len(np.unique(ids)) * 20 == len(ids)  # unique across the dataset, K rows each
+    for split, a in arrays.items():
+        assert set(a["split"]) == {split}
+
+
+def test_window_structure_dt_and_init(smoke_clusters):
+    dst, _ = smoke_clusters
+    a = as_arrays(read_split(dst, "train"))
+    K = 20
+    n = len(a["step"])
+    assert n % K == 0 and n > 0
+    np.testing.assert_array_equal(a["step"], np.tile(np.arange(K), n // K))
+    np.testing.assert_array_equal(a["window_id"].reshape(-1, K), a["window_id"].reshape(-1, K)[:, :1].repeat(K, 1))
+    assert np.all(a["is_init"] == (a["step"] == 0))
+    assert np.all(a["dt"][a["step"] == 0] == 0)
+    ts = a["timestamp"].reshape(-1, K)
+    np.testing.assert_allclose(a["dt"].reshape(-1, K)[:, 1:], np.diff(ts, axis=1) * 1e-6, rtol=1e-6)
+    assert np.all(np.diff(ts, axis=1) > 0)
+    assert np.all(a["step_mask"])  # tail="drop": no padding
+    tracks = a["track_id"].reshape(-1, K)
+    assert np.all(tracks == tracks[:, :1])
+
+
+def test_measurements_covariances_and_masks(smoke_clusters):
+    dst, _ = smoke_clusters
+    for split, a in _all(dst).items():
+        pm, R, z = a["point_mask"], a["R"].astype(np.float32), a["z"]
+        np.testing.assert_array_equal(pm.sum(1), a["n_points"])
+        assert set(np.unique(a["n_points"][a["step_mask"]])) <= {1, 3, 4}
+        np.testing.assert_array_equal(R, np.swapaxes(R, -1, -2))
+        np.linalg.cholesky(R.reshape(-1, 4, 4))  # every slot, real or padded, is SPD in float32
+        assert np.all(z[~pm] == 0)
+        assert np.allclose(R[~pm], np.eye(4))
+        single = a["cluster_size"] == 1
+        assert np.all(a["n_points"][single] == 1) and np.all(a["velocity_rank"][single] == 1)
+        # A single detection's velocity is radial: along its line of sight from the ego.
+        v = z[single, 0, 2:]
+        Rv = R[single, 0, 2:, 2:]
+        eig = np.linalg.eigvalsh(Rv.astype(np.float64))
+        assert np.all(eig[:, 1] >= 900.0 * 0.99)  # the tangential direction: (30 m/s)^2
+        # The mean point is the mean of the selected raw points.
+        multi = a["n_points"] >= 3
+        raw = a["n_points"][multi] - 1
+        zs = z[multi]
+        mean = np.array([zs[i, : raw[i], :2].mean(0) for i in range(len(zs))])
+        np.testing.assert_allclose(zs[np.arange(len(zs)), raw, :2], mean, atol=1e-3)
+        assert split and np.isfinite(v).all()
+
+
+def test_targets_come_from_ground_truth_with_the_manoeuvre(smoke_root, smoke_clusters):
+    dst, manifest = smoke_clusters
+    assert manifest["targets"]["centroid"] == 0 and manifest["targets"]["ground_truth"] > 0
+    a = as_arrays(read_split(dst, "eight"))
+    assert np.all(a["target_mask"]) and np.all(a["target_source"] == schema.TARGET_GROUND_TRUTH)
+    assert set(np.unique(a["manoeuvre"])) <= {5, 6}
+    # The target is the centre of the car driving the eight: within its box of the detections.
+    err = np.linalg.norm(a["z"][:, 0, :2] - a["target_state"][:, :2], axis=1)
+    assert np.percentile(err, 95) < 4.0
+    # Independent re-interpolation of the ground truth at the step timestamps.
+    gt = pq.read_table(smoke_root / "ground_truth" / "sequence_eight.parquet")
+    t = gt.column("timestamp").to_numpy()
+    np.testing.assert_allclose(a["target_state"][:, 0], np.interp(a["timestamp"], t, gt.column("x").to_numpy()), atol=1e-4)
+    np.testing.assert_allclose(a["target_state"][:, 5], np.interp(a["timestamp"], t, gt.column("ay").to_numpy()), atol=1e-4)
+    # Range to the ego: the eight is 12-48 m ahead of a parked ego at the origin.
+    np.testing.assert_allclose(a["target_range"], np.hypot(a["target_state"][:, 0], a["target_state"][:, 1]), rtol=1e-5)
+
+
+def test_centroid_targets_without_ground_truth(smoke_root, tmp_path):
+    manifest = convert_dataset(smoke_root, tmp_path / "c", window=20, sequences=["sequence_1"],
+                               ground_truth_dir=tmp_path / "nowhere")
+    assert manifest["targets"]["ground_truth"] == 0 and manifest["targets"]["centroid"] > 0
+    a = as_arrays(read_split(tmp_path / "c", "train"))
+    assert np.all(a["target_mask"][:, :2]) and not a["target_mask"][:, 2:].any()
+    assert np.all(a["target_state"][:, 2:] == 0)
+    assert np.all(a["target_source"] == schema.TARGET_CENTROID)
+
+
+def test_car_frame_is_the_sequence_frame_seen_from_the_ego(smoke_root, smoke_clusters, tmp_path):
+    seq_a = as_arrays(read_split(smoke_clusters[0], "follow"))
+    manifest = convert_dataset(smoke_root, tmp_path / "car", window=20, frame="car", sequences=["sequence_follow"])
+    car_a = as_arrays(read_split(tmp_path / "car", "follow"))
+    assert manifest["parameters"]["frame"] == "car"
+    np.testing.assert_array_equal(seq_a["timestamp"], car_a["timestamp"])
+    x, y = geometry.sequence_to_car(seq_a["z"][..., 0], seq_a["z"][..., 1], seq_a["ego_x"][:, None],
+                                    seq_a["ego_y"][:, None], seq_a["ego_yaw"][:, None].astype(np.float64))
+    pm = seq_a["point_mask"]
+    np.testing.assert_allclose(x[pm], car_a["z"][..., 0][pm], atol=2e-2)
+    np.testing.assert_allclose(y[pm], car_a["z"][..., 1][pm], atol=2e-2)
+    vx, vy = geometry.rotate(seq_a["z"][..., 2], seq_a["z"][..., 3], -seq_a["ego_yaw"][:, None].astype(np.float64))
+    np.testing.assert_allclose(vx[pm], car_a["z"][..., 2][pm], atol=2e-3)
+    np.testing.assert_allclose(car_a["target_range"], seq_a["target_range"], rtol=1e-4)
+
+
+def test_padded_tails_are_masked(smoke_root, tmp_path):
+    manifest = convert_dataset(smoke_root, tmp_path / "pad", window=30, tail="pad", min_tail=5, sequences=["sequence_1"])
+    a = as_arrays(read_split(tmp_path / "pad", "train"))
+    assert manifest["padded_steps"] == int((~a["step_mask"]).sum()) > 0
+    pad = ~a["step_mask"]
+    assert not a["point_mask"][pad].any() and not a["target_mask"][pad].any()
+    assert np.all(a["n_points"][pad] == 0) and np.all(a["dt"][pad] == 0)
+    windows = a["step_mask"].reshape(-1, 30)
+    # Padding only at the end of a window, and a padded window has at least min_tail steps.
+    assert np.all(np.diff(windows.astype(int), axis=1) <= 0)
+    assert windows.sum(1).min() >= 5
+    assert manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
+
+
+def _tables(dst):
+    return {p.relative_to(dst): pq.read_table(p) for p in sorted(dst.glob("*/*.parquet"))}
+
+
+def test_interrupted_conversion_resumes_to_the_same_dataset(smoke_root, smoke_clusters, tmp_path, monkeypatch):
+    reference, reference_manifest = smoke_clusters
+    dst = tmp_path / "resumed"
+    real = convert_module.convert_sequence
+    calls = []
+
+    def crash_on_third(dataset, name, index, options):
+        calls.append(name)
+        if len(calls) == 3:
+            # Leave a half-written temporary file behind, as a killed process would.
+            (dst / "validation").mkdir(parents=True, exist_ok=True)
+            (dst / "validation" / f".{name}.parquet.tmp-999").write_bytes(b"PAR1 half")
+            raise KeyboardInterrupt("simulated crash")
+        return real(dataset, name, index, options)
+
+    monkeypatch.setattr(convert_module, "convert_sequence", crash_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        convert_dataset(smoke_root, dst, window=20)
+    assert not (dst / "manifest.json").exists()
+    assert len(list(dst.glob("*/*.parquet"))) == 2  # finished files only; nothing half-written looks done
+    monkeypatch.setattr(convert_module, "convert_sequence", real)
+    calls.clear()
+    manifest = convert_dataset(smoke_root, dst, window=20)
+    assert not list(dst.glob("*/.*.tmp-*"))
+    got, want = _tables(dst), _tables(reference)
+    assert got.keys() == want.keys()
+    for key in want:
+        assert got[key].equals(want[key]), key
+    strip = lambda m: {k: v for k, v in m.items() if k != "source"}  # noqa: E731
+    assert strip(manifest) == strip(reference_manifest)
+    with pytest.raises(ValueError, match="other parameters"):
+        convert_dataset(smoke_root, dst, window=25)
+
+
+def test_parallel_workers_give_the_same_dataset(smoke_root, smoke_clusters, tmp_path):
+    reference, reference_manifest = smoke_clusters
+    manifest = convert_dataset(smoke_root, tmp_path / "par", window=20, workers=2)
+    got, want = _tables(tmp_path / "par"), _tables(reference)
+    assert got.keys() == want.keys() and all(got[k].equals(want[k]) for k in want)
+    assert manifest["points"] == reference_manifest["points"]
+
+
+def test_nan_rows_are_counted_in_the_manifest(smoke_root, tmp_path):
+    import h5py
+
+    root = tmp_path / "nan"
+    shutil.copytree(smoke_root, root)
+    path = root / "data" / "sequence_3" / "radar_data.h5"
+    with h5py.File(path, "r+") as h5:
+        data = h5["radar_data"][:]
+        data["x_seq"][-11:] = np.nan
+        h5["radar_data"][...] = data
+    manifest = convert_dataset(root, tmp_path / "c", window=20, sequences=["sequence_3"])
+    assert manifest["points"]["dropped"]["nan"] == 11
+    assert manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
