@@ -1,0 +1,106 @@
+"""Metric values equal hand-computed numpy values; the χ² interval equals tabulated values."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from estimators import keys
+from estimators.metrics import EstimationMetrics, chi2_interval
+
+
+@pytest.mark.parametrize("dof, lower, upper", [
+    (1, 0.000982, 5.024), (2, 0.0506, 7.378), (4, 0.484, 11.143), (6, 1.237, 14.449), (10, 3.247, 20.483), (400, 346.48, 457.31),
+], ids=lambda v: str(v))
+def test_chi2_interval_matches_tables(dof, lower, upper):
+    lo, hi = chi2_interval(dof)
+    assert lo == pytest.approx(lower, rel=2e-3)
+    assert hi == pytest.approx(upper, rel=2e-3)
+
+
+def test_chi2_interval_matches_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for dof in (3, 8, 40):
+        for p in (0.9, 0.99):
+            lo, hi = chi2_interval(dof, p)
+            assert lo == pytest.approx(stats.chi2.ppf((1 - p) / 2, dof), rel=1e-9)
+            assert hi == pytest.approx(stats.chi2.ppf(1 - (1 - p) / 2, dof), rel=1e-9)
+
+
+def _fixed_case():
+    rng = np.random.default_rng(0)
+    B, T, P = 3, 4, 2
+    target = rng.normal(size=(B, T, 6))
+    estimate = target + rng.normal(scale=0.5, size=(B, T, 6))
+    A = rng.normal(size=(B, T, 6, 6))
+    cov = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(6)
+    residual = rng.normal(size=(B, T, P, 4))
+    Sa = rng.normal(size=(B, T, P, 4, 4))
+    S = Sa @ np.swapaxes(Sa, -1, -2) + np.eye(4)
+    target_mask = np.ones((B, T, 6), bool)
+    target_mask[0, 1, 2:] = False  # position only at one step
+    step_mask = np.ones((B, T), bool)
+    step_mask[2, 3] = False  # padded step
+    innovation_mask = rng.random((B, T, P)) < 0.7
+    td = TensorDict({
+        keys.TARGET_STATE: torch.tensor(target), keys.TARGET_MASK: torch.tensor(target_mask),
+        keys.POSTERIOR_STATE: torch.tensor(estimate), keys.POSTERIOR_COVARIANCE: torch.tensor(cov),
+        keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones(B, T, 6, 6, dtype=torch.bool),
+        keys.INNOVATION_RESIDUAL: torch.tensor(residual), keys.INNOVATION_COVARIANCE: torch.tensor(S),
+        keys.INNOVATION_MASK: torch.tensor(innovation_mask), keys.STEP_MASK: torch.tensor(step_mask),
+    }, batch_size=[B, T])
+    return td, dict(target=target, estimate=estimate, cov=cov, residual=residual, S=S, target_mask=target_mask,
+                    step_mask=step_mask, innovation_mask=innovation_mask)
+
+
+def test_metrics_equal_numpy():
+    td, a = _fixed_case()
+    metric = EstimationMetrics()
+    metric.update(td[:2])  # two updates must give the same as one
+    metric.update(td[2:])
+    result = metric.compute()
+    err = a["target"] - a["estimate"]
+    known = a["target_mask"] & a["step_mask"][..., None]
+    for i, name in enumerate(keys.STATE_NAMES):
+        e = np.abs(err[..., i][known[..., i]])
+        assert result[f"mae_{name}"] == pytest.approx(e.mean(), rel=1e-12)
+        assert result[f"sigma_{name}"] == pytest.approx(e.std(), rel=1e-9)
+    for name, part in (("position", slice(0, 2)), ("velocity", slice(2, 4)), ("acceleration", slice(4, 6))):
+        both = known[..., part].all(-1)
+        assert result[f"{name}_rmse"] == pytest.approx(np.sqrt((err[..., part] ** 2).sum(-1)[both].mean()), rel=1e-12)
+    pv = known[..., :4].all(-1)
+    nees = np.einsum("...i,...ij,...j->...", err[..., :4], np.linalg.inv(a["cov"][..., :4, :4]), err[..., :4])[pv]
+    assert result["nees_mean"] == pytest.approx(nees.mean(), rel=1e-10)
+    assert result["nees_inside_95"] == pytest.approx(((nees >= 0.484) & (nees <= 11.143)).mean())
+    upd = a["innovation_mask"] & a["step_mask"][..., None]
+    nis = np.einsum("...i,...ij,...j->...", a["residual"], np.linalg.inv(a["S"]), a["residual"])[upd]
+    assert result["nis_mean"] == pytest.approx(nis.mean(), rel=1e-10)
+    assert result["nis_inside_95"] == pytest.approx(((nis >= 0.484) & (nis <= 11.143)).mean())
+    volume = np.sqrt(np.linalg.det(a["cov"][..., :4, :4]))[a["step_mask"]]
+    assert result["covariance_volume_geomean"] == pytest.approx(np.exp(np.log(volume).mean()), rel=1e-10)
+
+
+def test_unknown_covariance_block_is_left_out_and_traces_kept():
+    td, a = _fixed_case()
+    known = td[keys.POSTERIOR_COVARIANCE_KNOWN].clone()
+    known[0, :, 2, 2] = False  # track 0 cannot say its velocity covariance
+    td[keys.POSTERIOR_COVARIANCE_KNOWN] = known
+    metric = EstimationMetrics(keep_traces=True)
+    metric.update(td)
+    result = metric.compute()
+    err = a["target"] - a["estimate"]
+    pv = (a["target_mask"] & a["step_mask"][..., None])[..., :4].all(-1)
+    pv[0] = False
+    nees = np.einsum("...i,...ij,...j->...", err[..., :4], np.linalg.inv(a["cov"][..., :4, :4]), err[..., :4])[pv]
+    assert result["nees_mean"] == pytest.approx(nees.mean(), rel=1e-10)
+    traces = metric.traces()
+    assert traces["nees"].shape == (a["step_mask"].sum(),)
+    assert torch.isnan(traces["nees"][:4]).all()  # track 0's steps come first
+
+
+def test_no_valid_data_gives_nan_not_zero():
+    td, _ = _fixed_case()
+    td[keys.TARGET_MASK] = torch.zeros_like(td[keys.TARGET_MASK])
+    metric = EstimationMetrics()
+    metric.update(td)
+    assert np.isnan(metric.compute()["position_rmse"])
