@@ -4,6 +4,7 @@ from estimators import keys
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter
+from estimators.kalmannet import KalmanNet
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 from estimators.rollout import rollout
 
@@ -14,6 +15,7 @@ __all__ = [
     "ConstantVelocity",
     "Estimator",
     "KalmanFilter",
+    "KalmanNet",
     "MotionModel",
     "keys",
     "rollout",

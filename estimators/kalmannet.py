@@ -1,0 +1,438 @@
+"""KalmanNet, architecture #2 (Revach et al. 2022), as a schema estimator.
+
+The prior comes from an injected motion model, ``x⁻ = F(dt) x⁺``; each real point of a
+step is one sequential update ``x⁺ = x⁻ + K(z − Hx⁻)`` whose gain ``K`` the
+:class:`GainNetwork` computes from four L2-normalised features (DESIGN.md, "KalmanNet
+facts"):
+
+* F1 ``z − z_last``: this point minus the measurement of the last update;
+* F2 ``z − Hx⁻``: the innovation;
+* F3 ``x⁺_last − x⁺_previous``: the change of the posterior over the last update;
+* F4 ``x⁺_last − x⁻_last``: the correction the last update made.
+
+A point's "prior" is the state before its update: ``F(dt)`` applied to the last posterior
+for the step's first update, the previous point's posterior for the others (F = I within
+a step). Every quantity the features and GRUs carry is the one of the last *update*, so a
+masked point or a missed step (no real point) changes none of them; a missed step only
+predicts the state. ``is_init`` restarts a track as the Kalman filter does: ``x₀ = (z, 0,
+0)`` from its first real point, the step's other points are updates, and the hidden states
+return to ``vec(Q₀)``, ``vec(Σ₀)``, ``vec(S₀)``; the last-update memory becomes ``x₀`` (and
+``z₀``), as the reference's ``InitSequence`` does.
+
+Covariances are the ones the gain implies (:mod:`estimators.implied_covariance`), with the
+acceleration block NaN and marked unknown.
+
+Input scaling: features are unit vectors, so their overall size never reaches the
+network, but the *ratios* between components do (a 1 m position error and a 1 m/s
+velocity error weigh the same in F2). ``state_scale`` sets the unit of each state
+component for the network: features are divided by it before normalising, and the gain is
+learned in those units, ``K = D K̃ D_H⁻¹`` with ``D = diag(state_scale)``. The default
+(ones, SI units) is the reference's behaviour.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as nnf
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Unbounded
+
+from estimators import keys
+from estimators.base import Estimator
+from estimators.implied_covariance import (
+    UNKNOWN,
+    assemble_covariance,
+    gaussian_log_likelihood,
+    implied_covariance,
+    is_positive_definite,
+)
+from estimators.kalman import initial_estimate
+from estimators.motion import ConstantAcceleration, MotionModel
+from estimators.validation import check_step_inputs
+
+M, N = keys.STATE_DIM, keys.MEASUREMENT_DIM
+FEATURE_EPS = 1e-12  # the reference's eps of F.normalize
+
+# The part of the state the features need, keyed as in the schema; see keys.py.
+MEMORY_KEYS = (
+    keys.KALMANNET_LAST_POSTERIOR,
+    keys.KALMANNET_PREVIOUS_POSTERIOR,
+    keys.KALMANNET_LAST_PRIOR,
+    keys.KALMANNET_LAST_MEASUREMENT,
+)
+HIDDEN_KEYS = (keys.KALMANNET_HIDDEN_Q, keys.KALMANNET_HIDDEN_SIGMA, keys.KALMANNET_HIDDEN_S)
+
+
+def _linear_relu(n_in: int, n_out: int) -> nn.Sequential:
+    # In place: ReLU's backward needs only its output, and a Linear's output is fresh.
+    return nn.Sequential(nn.Linear(n_in, n_out), nn.ReLU(inplace=True))
+
+
+class GainNetwork(nn.Module):
+    """KalmanNet architecture #2: three GRUs (Q, Σ, S) and FC1–FC7, the block table of DESIGN.md.
+
+    Works on flat batches ``[N, ·]``. ``forward`` returns the gain ``[N, m, n]`` and the new
+    hidden states; it keeps nothing on the module.
+
+    Args:
+        state_dim: m. measurement_dim: n.
+        in_mult: width multiplier of the input layers FC5, FC6, FC7 (the reference's 5).
+        out_mult: width multiplier of FC2's hidden layer (the reference's 40).
+
+    Example:
+        >>> net = GainNetwork()
+        >>> sum(p.numel() for p in net.parameters())
+        187788
+    """
+
+    def __init__(self, state_dim: int = M, measurement_dim: int = N, in_mult: int = 5, out_mult: int = 40) -> None:
+        super().__init__()
+        m, n = state_dim, measurement_dim
+        self.state_dim, self.measurement_dim = m, n
+        self.fc5 = _linear_relu(m, in_mult * m)  # on F4
+        self.gru_q = nn.GRUCell(in_mult * m, m * m)
+        self.fc6 = _linear_relu(m, in_mult * m)  # on F3
+        self.gru_sigma = nn.GRUCell(m * m + in_mult * m, m * m)
+        self.fc1 = _linear_relu(m * m, n * n)
+        self.fc7 = _linear_relu(2 * n, 2 * n * in_mult)  # on F1 ⊕ F2
+        self.gru_s = nn.GRUCell(n * n + 2 * n * in_mult, n * n)
+        fc2_in = n * n + m * m
+        self.fc2 = nn.Sequential(nn.Linear(fc2_in, out_mult * fc2_in), nn.ReLU(inplace=True), nn.Linear(out_mult * fc2_in, n * m))
+        self.fc3 = _linear_relu(n * n + n * m, m * m)
+        self.fc4 = _linear_relu(2 * m * m, m * m)
+
+    def forward(
+        self,
+        obs_diff: Tensor,
+        innovation: Tensor,
+        evolution_diff: Tensor,
+        update_diff: Tensor,
+        hidden_q: Tensor,
+        hidden_sigma: Tensor,
+        hidden_s: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Features F1–F4 (normalised) and hidden states in; ``(gain, h_Q, h_Σ, h_S)`` out."""
+        hidden_q = self.gru_q(self.fc5(update_diff), hidden_q)
+        out_sigma = self.gru_sigma(torch.cat([hidden_q, self.fc6(evolution_diff)], -1), hidden_sigma)
+        in_s = torch.cat([self.fc1(out_sigma), self.fc7(torch.cat([obs_diff, innovation], -1))], -1)
+        hidden_s = self.gru_s(in_s, hidden_s)
+        gain = self.fc2(torch.cat([out_sigma, hidden_s], -1))
+        # Backward flow: FC4's output, not the Σ-GRU's, is the next h_Σ (the reference).
+        out_fc3 = self.fc3(torch.cat([hidden_s, gain], -1))
+        hidden_sigma = self.fc4(torch.cat([out_sigma, out_fc3], -1))
+        return gain.view(-1, self.state_dim, self.measurement_dim), hidden_q, hidden_sigma, hidden_s
+
+
+def _normalise(x: Tensor) -> Tensor:
+    return nnf.normalize(x, p=2.0, dim=-1, eps=FEATURE_EPS)
+
+
+def _matrix_tensor(value, size: int, default: float, name: str) -> Tensor:
+    """Q₀, Σ₀ or S₀ from None (``default · I``), a scalar, or a ``size x size`` matrix."""
+    if value is None:
+        return default * torch.eye(size)
+    value = torch.as_tensor(value, dtype=torch.float32)
+    if value.ndim == 0:
+        return value * torch.eye(size)
+    if tuple(value.shape) != (size, size) or not torch.isfinite(value).all():
+        raise ValueError(f"{name}: expected a finite scalar or {size}x{size} matrix, got shape {tuple(value.shape)}")
+    return value
+
+
+class KalmanNet(Estimator):
+    """KalmanNet (architecture #2) over the 6-D state with an injected motion model.
+
+    Per step: on ``is_init`` start from the first real point and reset the hidden states,
+    otherwise predict ``x⁻ = F(dt) x⁺``; then one learned-gain update per remaining real
+    point. Writes the schema's prior, posterior and innovation keys with the covariances
+    the gains imply (acceleration block NaN, marked unknown in ``("posterior",
+    "covariance_known")``; prior covariance likewise NaN where unknown), and its own state
+    under ``("kalmannet", ...)``.
+
+    Args:
+        motion: the motion model giving ``F(dt)`` (default
+            :class:`~estimators.motion.ConstantAcceleration`; its ``Q`` is not used).
+        initial_q: Q₀ for ``h_Q = vec(Q₀)``: None (I), a scalar times I, or a 6x6 matrix.
+        initial_sigma: Σ₀ for ``h_Σ`` (default 0).
+        initial_s: S₀ for ``h_S``, 4x4 (default I).
+        state_scale: per-component units of the network (6 positive numbers, default
+            ones); see the module docstring, "Input scaling".
+        in_mult, out_mult: width multipliers (the reference's 5 and 40).
+        validate: check each step's inputs.
+
+    Example:
+        >>> import torch
+        >>> from estimators import KalmanNet, rollout
+        >>> from estimators.testing import random_sequence
+        >>> knet = KalmanNet()
+        >>> out = rollout(knet, random_sequence(batch=3, steps=10))
+        >>> out["posterior", "state"].shape, bool(out["posterior", "covariance_known"][0, 0, 4, 4])
+        (torch.Size([3, 10, 6]), False)
+    """
+
+    state_keys = (keys.POSTERIOR_STATE, *HIDDEN_KEYS, *MEMORY_KEYS)
+    extra_out_keys = (keys.KALMANNET_GAIN, keys.KALMANNET_COVARIANCE_VALID, keys.KALMANNET_INNOVATION_VALID)
+
+    def __init__(
+        self,
+        motion: MotionModel | None = None,
+        initial_q=None,
+        initial_sigma=None,
+        initial_s=None,
+        state_scale: Sequence[float] | Tensor | None = None,
+        in_mult: int = 5,
+        out_mult: int = 40,
+        validate: bool = True,
+    ) -> None:
+        # No float64 fallback: it recomputes tracks whose 6x6 posterior is not factorable,
+        # and KalmanNet's never is (its acceleration block is unknown, NaN); the implied
+        # covariance's own validity is reported in ("kalmannet", "covariance_valid").
+        super().__init__(validate=validate, float64_fallback=False)
+        self.motion = motion if motion is not None else ConstantAcceleration()
+        self.gain_network = GainNetwork(M, N, in_mult, out_mult)
+        self.register_buffer("initial_hidden_q", _matrix_tensor(initial_q, M, 1.0, "initial_q").flatten())
+        self.register_buffer("initial_hidden_sigma", _matrix_tensor(initial_sigma, M, 0.0, "initial_sigma").flatten())
+        self.register_buffer("initial_hidden_s", _matrix_tensor(initial_s, N, 1.0, "initial_s").flatten())
+        if state_scale is not None:
+            state_scale = torch.as_tensor(state_scale, dtype=torch.float32)
+            if tuple(state_scale.shape) != (M,) or not (torch.isfinite(state_scale) & (state_scale > 0)).all():
+                raise ValueError(f"state_scale: expected {M} positive finite numbers, got {state_scale.tolist()}")
+        self.register_buffer("state_scale", state_scale)
+
+    def state_spec(self, batch_shape, dtype, device):
+        b = tuple(batch_shape)
+
+        def real(*shape):
+            return Unbounded(shape=(*b, *shape), dtype=dtype, device=device)
+
+        def flag(*shape):
+            # torchrl's Binary wants n = 0 for a scalar (shape ()) flag.
+            return Binary(n=(b + shape)[-1] if b + shape else 0, shape=(*b, *shape), dtype=torch.bool, device=device)
+
+        return {
+            keys.KALMANNET_HIDDEN_Q: real(M * M),
+            keys.KALMANNET_HIDDEN_SIGMA: real(M * M),
+            keys.KALMANNET_HIDDEN_S: real(N * N),
+            keys.KALMANNET_LAST_POSTERIOR: real(M),
+            keys.KALMANNET_PREVIOUS_POSTERIOR: real(M),
+            keys.KALMANNET_LAST_PRIOR: real(M),
+            keys.KALMANNET_LAST_MEASUREMENT: real(N),
+            keys.KALMANNET_COVARIANCE_VALID: flag(),
+        }
+
+    def output_spec(self, batch_shape, n_points, dtype=torch.float32, device=None):
+        # The gain and the innovation flags have the step's P axis, which state_spec lacks.
+        spec = super().output_spec(batch_shape, n_points, dtype, device)
+        b = tuple(batch_shape)
+        spec[keys.KALMANNET_GAIN] = Unbounded(shape=(*b, n_points, M, N), dtype=dtype, device=device)
+        spec[keys.KALMANNET_INNOVATION_VALID] = Binary(n=n_points, shape=(*b, n_points), dtype=torch.bool, device=device)
+        return spec
+
+    def _check_dtype(self, z: Tensor) -> None:
+        weight = self.gain_network.fc2[0].weight
+        if z.dtype != weight.dtype:
+            raise ValueError(
+                f"key {keys.MEASUREMENT_Z!r}: dtype {z.dtype}, but KalmanNet's parameters are {weight.dtype}; "
+                f"convert the module (e.g. .to({z.dtype}))"
+            )
+        if z.device != weight.device:
+            raise ValueError(f"key {keys.MEASUREMENT_Z!r}: on {z.device}, but KalmanNet's parameters are on {weight.device}")
+
+    def step(self, z, R, mask, dt, is_init, state):
+        self._check_dtype(z)
+        batch, n_points = z.shape[:-2], z.shape[-2]
+        z, R = z.reshape(-1, n_points, N), R.reshape(-1, n_points, N, N)
+        mask, dt, is_init = mask.reshape(-1, n_points), dt.reshape(-1), is_init.reshape(-1)
+        state = {k: v.reshape(-1, *v.shape[len(batch):]) for k, v in state.items()}
+        init_state, init_cov, used = initial_estimate(z, R, mask, 1.0)
+        updates = mask & ~(used & is_init[:, None])
+        safe_dt = torch.where(is_init, torch.ones_like(dt), dt)  # dt of a new track is meaningless
+        out = self._recurrence(z, updates, self.motion.transition(safe_dt), is_init, init_state, state)
+        out.update(self._covariance_outputs(out.pop("gains"), out.pop("residuals"), R, updates, is_init, init_cov))
+        return {k: v.reshape(torch.Size([*batch, *v.shape[1:]])) for k, v in out.items()}
+
+    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None) -> TensorDictBase:
+        """The fast path of :func:`~estimators.rollout.rollout`: same result, less per-step work.
+
+        Everything that does not depend on the recurrence (initial estimates, ``F(dt)``,
+        which points update, and all implied covariances) is computed for the whole
+        sequence at once; the Python loop over time runs the network and the state update
+        only, skipping restarts and masking on steps where no track needs them.
+
+        Args:
+            sequence: ``[*B, T]`` step inputs of the schema.
+            state: optional ``[*B]`` state_keys to continue from (truncated
+                backpropagation through time: pass the previous window's last step,
+                detached); without it the first step must start every track.
+
+        Returns:
+            ``[*B, T]`` tensordict with ``out_keys``, equal to ``rollout(self, sequence)``.
+        """
+        if sequence.batch_dims < 1 or sequence.batch_size[-1] == 0:
+            raise ValueError(f"sequence needs batch dims [*B, T] with T > 0, got batch_size {tuple(sequence.batch_size)}")
+        if self.validate:
+            check_step_inputs(sequence)
+            if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
+                raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
+        z = sequence.get(keys.MEASUREMENT_Z)
+        self._check_dtype(z)
+        batch, steps, n_points = sequence.batch_size[:-1], z.shape[-3], z.shape[-2]
+        z = z.reshape(-1, steps, n_points, N)
+        R = sequence.get(keys.MEASUREMENT_R).reshape(-1, steps, n_points, N, N)
+        mask = sequence.get(keys.MEASUREMENT_MASK).reshape(-1, steps, n_points)
+        dt = sequence.get(keys.DT).reshape(-1, steps)
+        is_init = sequence.get(keys.IS_INIT).reshape(-1, steps)
+        carry = {} if state is None else {k: state.get(k).reshape(-1, *state.get(k).shape[len(batch):]) for k in self.state_keys}
+
+        init_state, init_cov, used = initial_estimate(z, R, mask, 1.0)
+        updates = mask & ~(used & is_init[..., None])
+        transition = self.motion.transition(torch.where(is_init, torch.ones_like(dt), dt))
+        # One host sync up front, so that the loop can skip work no track needs.
+        any_restart = is_init.any(0).tolist()
+        all_update = updates.all(0).tolist()
+        per_step = []
+        for t in range(steps):
+            out = self._recurrence(
+                z[:, t], updates[:, t], transition[:, t], is_init[:, t], init_state[:, t], carry,
+                any_restart=any_restart[t], all_update=all_update[t],
+            )
+            carry = {k: out[k] for k in self.state_keys}
+            per_step.append(out)
+        stacked = {k: torch.stack([o[k] for o in per_step], 1) for k in per_step[0]}
+        stacked.update(self._covariance_outputs(stacked.pop("gains"), stacked.pop("residuals"), R, updates, is_init, init_cov))
+        shape = (*batch, steps)
+        return TensorDict({k: v.reshape(*shape, *v.shape[2:]) for k, v in stacked.items()}, batch_size=shape, device=sequence.device)
+
+    def _fresh_state(self, init_state: Tensor) -> dict:
+        """Hidden states and last-update memory of a track that starts at ``init_state``."""
+        n_tracks, dtype = init_state.shape[0], init_state.dtype
+        return {
+            keys.KALMANNET_HIDDEN_Q: self.initial_hidden_q.to(dtype).expand(n_tracks, -1),
+            keys.KALMANNET_HIDDEN_SIGMA: self.initial_hidden_sigma.to(dtype).expand(n_tracks, -1),
+            keys.KALMANNET_HIDDEN_S: self.initial_hidden_s.to(dtype).expand(n_tracks, -1),
+            keys.KALMANNET_LAST_POSTERIOR: init_state,
+            keys.KALMANNET_PREVIOUS_POSTERIOR: init_state,
+            keys.KALMANNET_LAST_PRIOR: init_state,
+            keys.KALMANNET_LAST_MEASUREMENT: init_state[:, :N],
+        }
+
+    def _recurrence(self, z, updates, transition, is_init, init_state, state, any_restart=True, all_update=None) -> dict:
+        """Predict and the step's learned-gain updates on flat ``[N_tracks, ...]`` tensors: the hot path.
+
+        ``any_restart`` False and ``all_update[p]`` True are promises (checked by the caller)
+        that let it skip the restart and masking selects; the result is the same.
+        """
+        if keys.POSTERIOR_STATE in state:
+            x = (transition @ state[keys.POSTERIOR_STATE].unsqueeze(-1)).squeeze(-1)
+            carry = {k: state[k] for k in (*HIDDEN_KEYS, *MEMORY_KEYS)}
+            if any_restart:
+                restart = is_init[:, None]
+                fresh = self._fresh_state(init_state)
+                x = torch.where(restart, init_state, x)
+                carry = {k: torch.where(restart, fresh[k], v) for k, v in carry.items()}
+        else:
+            x, carry = init_state, self._fresh_state(init_state)
+        prior_state = x
+        h_q, h_sigma, h_s = (carry[k] for k in HIDDEN_KEYS)
+        last_post, prev_post, last_prior, last_z = (carry[k] for k in MEMORY_KEYS)
+
+        scale = None if self.state_scale is None else self.state_scale.to(z.dtype)
+        gains, residuals = [], []
+        for point in range(z.shape[-2]):
+            z_point = z[:, point]
+            residual = z_point - x[:, :N]
+            features = [z_point - last_z, residual, last_post - prev_post, last_post - last_prior]
+            if scale is not None:
+                features = [f / (scale[:N] if f.shape[-1] == N else scale) for f in features]
+            gain, new_h_q, new_h_sigma, new_h_s = self.gain_network(*map(_normalise, features), h_q, h_sigma, h_s)
+            if scale is not None:
+                gain = gain * scale[:, None] / scale[:N]  # K = D K̃ D_H⁻¹, physical units
+            new_x = x + (gain @ residual.unsqueeze(-1)).squeeze(-1)
+            if all_update is not None and all_update[point]:
+                prev_post, last_post, last_prior, last_z = last_post, new_x, x, z_point
+                h_q, h_sigma, h_s, x = new_h_q, new_h_sigma, new_h_s, new_x
+            else:
+                # Commit only where this point is real: a masked point changes nothing.
+                valid = updates[:, point, None]
+                prev_post = torch.where(valid, last_post, prev_post)
+                last_post = torch.where(valid, new_x, last_post)
+                last_prior = torch.where(valid, x, last_prior)
+                last_z = torch.where(valid, z_point, last_z)
+                h_q = torch.where(valid, new_h_q, h_q)
+                h_sigma = torch.where(valid, new_h_sigma, h_sigma)
+                h_s = torch.where(valid, new_h_s, h_s)
+                x = torch.where(valid, new_x, x)
+                gain = torch.where(valid[..., None], gain, torch.zeros_like(gain))
+                residual = torch.where(valid, residual, torch.zeros_like(residual))
+            gains.append(gain)
+            residuals.append(residual)
+        return {
+            keys.PRIOR_STATE: prior_state,
+            keys.POSTERIOR_STATE: x,
+            keys.INNOVATION_MASK: updates,
+            keys.KALMANNET_HIDDEN_Q: h_q,
+            keys.KALMANNET_HIDDEN_SIGMA: h_sigma,
+            keys.KALMANNET_HIDDEN_S: h_s,
+            keys.KALMANNET_LAST_POSTERIOR: last_post,
+            keys.KALMANNET_PREVIOUS_POSTERIOR: prev_post,
+            keys.KALMANNET_LAST_PRIOR: last_prior,
+            keys.KALMANNET_LAST_MEASUREMENT: last_z,
+            "gains": torch.stack(gains, 1),
+            "residuals": torch.stack(residuals, 1),
+        }
+
+    @staticmethod
+    def _covariance_outputs(gains, residuals, R, updates, is_init, init_cov) -> dict:
+        """Innovation and prior/posterior covariances the gains imply, for any leading dims ``[*L]``.
+
+        ``gains [*L, P, 6, 4]``, ``residuals [*L, P, 4]``, ``R [*L, P, 4, 4]``, ``updates [*L, P]``,
+        ``is_init [*L]``, ``init_cov [*L, 6, 6]``. The prior covariance is the one implied by
+        the step's first update (on a restart: the initial ``R₀`` block); the posterior's by
+        its last. With no update and no restart (a missed detection) nothing is known:
+        NaN, all unknown, not valid.
+        """
+        n_points = gains.shape[-3]
+        implied = implied_covariance(gains, R)
+        eye = torch.eye(N, dtype=R.dtype, device=R.device)
+        # Where no update happened S is a placeholder I (as the Kalman filter pads); the
+        # innovation mask says so.
+        innovation_cov = torch.where(updates[..., None, None], implied.innovation_covariance, eye)
+        log_likelihood, innovation_valid = gaussian_log_likelihood(residuals, innovation_cov)
+        log_likelihood = torch.where(updates, log_likelihood, torch.zeros_like(log_likelihood))
+        innovation_valid = innovation_valid & implied.innovation_valid & updates
+
+        any_update = updates.any(-1)
+        index = torch.arange(n_points, device=updates.device)
+        first = torch.where(updates, index, n_points).amin(-1).clamp_max(n_points - 1)
+        last = torch.where(updates, index, -1).amax(-1).clamp_min(0)
+
+        def pick(value, which):  # value [*L, P, ...] at the update ``which`` [*L]
+            lead = which.ndim
+            index = which.reshape(*which.shape, *([1] * (value.ndim - lead)))
+            return torch.take_along_dim(value, index, dim=lead).squeeze(lead)
+
+        prior_cov, known = assemble_covariance(pick(implied.prior_observed, first), pick(implied.prior_cross, first))
+        posterior_cov, _ = assemble_covariance(pick(implied.posterior_observed, last), pick(implied.posterior_cross, last))
+        # A restart's state is its first point: its observed block is that point's R, and
+        # its error is independent of the (unknown) acceleration.
+        start_cov, _ = assemble_covariance(init_cov[..., :N, :N], torch.zeros_like(init_cov[..., N:, :N]))
+        nothing = torch.full_like(start_cov, UNKNOWN)
+        restart, has_update = is_init[..., None, None], any_update[..., None, None]
+        prior_cov = torch.where(restart, start_cov, torch.where(has_update, prior_cov, nothing))
+        posterior_cov = torch.where(has_update, posterior_cov, torch.where(restart, start_cov, nothing))
+        posterior_known = known & (has_update | restart)
+        covariance_valid = torch.where(any_update, pick(implied.posterior_valid, last), is_init & is_positive_definite(init_cov[..., :N, :N]))
+        return {
+            keys.PRIOR_COVARIANCE: prior_cov,
+            keys.POSTERIOR_COVARIANCE: posterior_cov,
+            keys.POSTERIOR_COVARIANCE_KNOWN: posterior_known,
+            keys.INNOVATION_RESIDUAL: residuals,
+            keys.INNOVATION_COVARIANCE: innovation_cov,
+            keys.INNOVATION_LOG_LIKELIHOOD: log_likelihood,
+            keys.KALMANNET_GAIN: gains,
+            keys.KALMANNET_COVARIANCE_VALID: covariance_valid,
+            keys.KALMANNET_INNOVATION_VALID: innovation_valid,
+        }
