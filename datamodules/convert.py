@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from datamodules import geometry, layout, schema
@@ -101,11 +102,17 @@ def split_of(category: str) -> str:
 
 def _ground_truth(path, frame_tracks: np.ndarray):
     """Ground-truth rows of the given tracks, sorted by (track code, timestamp)."""
-    table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"])
-    track = np.array(table.column("track_id").to_pylist(), dtype="S") if table.num_rows else np.zeros(0, "S1")
-    code = np.searchsorted(frame_tracks, track)
-    code = np.minimum(code, max(len(frame_tracks) - 1, 0))
-    known = (frame_tracks[code] == track) if len(frame_tracks) else np.zeros(len(track), bool)
+    table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"],
+                          read_dictionary=["track_id"])
+    tracks = table.column("track_id").combine_chunks()
+    if not isinstance(tracks, pa.DictionaryArray):
+        tracks = tracks.dictionary_encode()
+    names = np.array(tracks.dictionary.to_pylist(), dtype="S") if len(tracks.dictionary) else np.zeros(0, "S1")
+    top = max(len(frame_tracks) - 1, 0)
+    name_code = np.minimum(np.searchsorted(frame_tracks, names), top)
+    name_known = (frame_tracks[name_code] == names) if len(frame_tracks) else np.zeros(len(names), bool)
+    indices = tracks.indices.to_numpy(zero_copy_only=False)
+    code, known = name_code[indices], name_known[indices]
     cols = {k: table.column(k).to_numpy() for k in ("timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre")}
     cols = {k: v[known] for k, v in cols.items()}
     code = code[known]
@@ -144,7 +151,8 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
         ``read == kept + sum(dropped.values())``.
     """
     options.validate()
-    seq = dataset.read_sequence(name, fields=_READ_FIELDS)
+    # float32 as stored: only the few candidate rows are promoted to float64 below.
+    seq = dataset.read_sequence(name, fields=_READ_FIELDS, float_dtype=np.float32)
     radar = seq.radar
     split = split_of(seq.category)
     label, track = radar["label_id"], radar["track_id"]
@@ -159,9 +167,13 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     rows = np.flatnonzero(vehicle & has_track)
     track_names, track_index = np.unique(track[rows], return_inverse=True)
     scene = seq.row_scene[rows]
-    vr = radar["vr_compensated"][rows]
+    vr = radar["vr_compensated"][rows].astype(np.float64)
     order = np.lexsort((rows, vr, scene, track_index))
     rows, track_index, scene, vr = rows[order], track_index[order], scene[order], vr[order]
+    radar = {key: (value[rows].astype(np.float64) if value.dtype.kind == "f" else value[rows])
+             for key, value in radar.items() if key not in ("track_id", "timestamp")}
+    label = radar["label_id"]
+    rows = np.arange(len(rows))  # columns of `radar` are now the sorted candidate rows
     n_det = len(rows)
     cluster_key = track_index.astype(np.int64) * (len(seq.scenes) + 1) + scene
     new_cluster = np.r_[True, cluster_key[1:] != cluster_key[:-1]] if n_det else np.zeros(0, bool)

@@ -83,7 +83,7 @@ class SequenceData:
     row_scene: np.ndarray
     rows_total: int
     nan_rows: int
-    unscened_rows: int = 0
+    unscened_rows: int = 0  # finite rows outside every scene's radar_indices
     meta: dict = field(default_factory=dict)
 
 
@@ -176,13 +176,15 @@ class RadarScenes:
         path = self.ground_truth_dir / f"{name}.parquet"
         return path if path.is_file() else None
 
-    def read_sequence(self, name: str, fields=None) -> SequenceData:
+    def read_sequence(self, name: str, fields=None, float_dtype=np.float64) -> SequenceData:
         """Read and validate one sequence.
 
         Args:
             name: the sequence's name in ``sequences.json``.
-            fields: radar_data fields to load (default all); ``timestamp`` and the float
-                fields used for the NaN check are always included.
+            fields: radar_data fields to load (default all; ``timestamp`` always). The
+                NaN check covers the loaded float fields.
+            float_dtype: dtype of float fields (float64; float32 avoids a copy when
+                the file stores float32).
 
         Raises:
             RadarScenesFormatError: a file or field is missing, of the wrong type, or
@@ -198,8 +200,8 @@ class RadarScenes:
             raise RadarScenesFormatError(h5_path, "<file>", "an existing HDF5 file", "no such file")
         try:
             with h5py.File(h5_path, "r") as h5:
-                radar = _read_compound(h5, "radar_data", layout.RADAR_FIELDS, h5_path, fields)
-                odometry = _read_compound(h5, "odometry", layout.ODOMETRY_FIELDS, h5_path, None)
+                radar = _read_compound(h5, "radar_data", layout.RADAR_FIELDS, h5_path, fields, float_dtype)
+                odometry = _read_compound(h5, "odometry", layout.ODOMETRY_FIELDS, h5_path, None, np.float64)
         except OSError as err:  # truncated or not HDF5 at all
             raise RadarScenesFormatError(h5_path, "<file>", "a readable HDF5 file", str(err)) from err
         rows_total = len(radar["timestamp"])
@@ -234,7 +236,7 @@ class RadarScenes:
         )
 
 
-def _read_compound(h5: h5py.File, dataset_name: str, spec, path: Path, wanted) -> dict[str, np.ndarray]:
+def _read_compound(h5: h5py.File, dataset_name: str, spec, path: Path, wanted, float_dtype) -> dict[str, np.ndarray]:
     if dataset_name not in h5:
         raise RadarScenesFormatError(path, dataset_name, "a root compound dataset", "missing")
     dataset = h5[dataset_name]
@@ -244,18 +246,17 @@ def _read_compound(h5: h5py.File, dataset_name: str, spec, path: Path, wanted) -
     kinds = dict(spec)
     load = [n for n, _ in spec]
     if wanted is not None:
-        wanted = set(wanted) | {"timestamp"} | set(_FLOAT_FIELDS)
+        wanted = set(wanted) | {"timestamp"}
         load = [n for n in load if n in wanted]
     for name in load:
         if name not in names:
             raise RadarScenesFormatError(path, f"{dataset_name}/{name}", f"a field of kind {kinds[name]!r}", "missing")
         _check_kind(dataset.dtype.fields[name][0], kinds[name], path, f"{dataset_name}/{name}")
     try:
-        raw = dataset.fields(load)[...] if len(load) < len(names) else dataset[...]
+        # One contiguous read of whole records is ~2x faster than h5py's field selection.
+        raw = dataset[...]
     except OSError as err:
         raise RadarScenesFormatError(path, dataset_name, "readable data", str(err)) from err
-    if len(load) == 1:  # h5py returns a plain array for one field
-        raw = {load[0]: raw}
     out = {}
     for name in load:
         column = raw[name]
@@ -267,7 +268,7 @@ def _read_compound(h5: h5py.File, dataset_name: str, spec, path: Path, wanted) -
                 raise RadarScenesFormatError(path, f"{dataset_name}/{name}", "values below 2**63", str(column.max()))
             out[name] = column.astype(_SMALL_INTS.get(name, np.int64))
         else:
-            out[name] = column.astype(np.float64)
+            out[name] = column.astype(float_dtype, copy=False)
     return out
 
 
@@ -296,8 +297,7 @@ def _as_bytes(column: np.ndarray) -> np.ndarray:
 def _check_increasing(values: np.ndarray, path: Path, name: str, strict: bool):
     if values.size < 2:
         return
-    step = np.diff(values)
-    bad = step <= 0 if strict else step < 0
+    bad = values[1:] <= values[:-1] if strict else values[1:] < values[:-1]
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         order = "strictly increasing" if strict else "non-decreasing"
@@ -320,27 +320,33 @@ def _read_scenes(content: dict, path: Path, n_rows: int, n_odometry: int) -> Sce
         if key in seen:
             raise RadarScenesFormatError(path, f"scenes.{key}.next_timestamp", "a chain without cycles", "a repeated timestamp")
         seen.add(key)
-        for required in ("sensor_id", "next_timestamp", "odometry_index", "radar_indices"):
-            _require(scene, required, path, "a value", f"scenes.{key}.")
-        chain.append((int(key), scene))
-        current = scene["next_timestamp"]
+        try:
+            chain.append((int(key), scene["sensor_id"], scene["odometry_index"], scene["radar_indices"]))
+            current = scene["next_timestamp"]
+        except (KeyError, TypeError):
+            for required in ("sensor_id", "next_timestamp", "odometry_index", "radar_indices"):
+                _require(scene, required, path, "a value", f"scenes.{key}.")
+            raise
     if len(chain) != len(entries):
         raise RadarScenesFormatError(path, "scenes", f"all {len(entries)} scenes reachable from first_timestamp via next_timestamp", f"{len(chain)} reachable")
-    timestamp = np.array([t for t, _ in chain], dtype=np.int64)
+    timestamp = np.array([c[0] for c in chain], dtype=np.int64)
     _check_increasing(timestamp, path, "scenes (chain order)", strict=True)
-    indices = np.array([s["radar_indices"] for _, s in chain], dtype=np.int64).reshape(-1, 2)
+    try:
+        indices = np.array([c[3] for c in chain], dtype=np.int64).reshape(len(chain), 2)
+    except (ValueError, TypeError) as err:
+        raise RadarScenesFormatError(path, "scenes.*.radar_indices", "pairs [start, end) of integers", str(err)) from err
     start, end = indices[:, 0], indices[:, 1]
     if (start < 0).any() or (end < start).any() or (end > n_rows).any() or (start[1:] < end[:-1]).any():
         raise RadarScenesFormatError(path, "scenes.*.radar_indices", f"ordered, non-overlapping [start, end) within 0..{n_rows}")
-    odometry_index = np.array([s["odometry_index"] for _, s in chain], dtype=np.int64)
+    odometry_index = np.array([c[2] for c in chain], dtype=np.int64)
     if ((odometry_index < 0) | (odometry_index >= n_odometry)).any():
         raise RadarScenesFormatError(path, "scenes.*.odometry_index", f"indices within 0..{n_odometry - 1}")
-    sensor_id = np.array([s["sensor_id"] for _, s in chain], dtype=np.int64)
+    sensor_id = np.array([c[1] for c in chain], dtype=np.int64)
     if not np.isin(sensor_id, list(layout.DEFAULT_MOUNTINGS)).all():
         raise RadarScenesFormatError(path, "scenes.*.sensor_id", "sensor ids 1..4", str(sorted(set(sensor_id.tolist()))))
     return SceneTable(
         timestamp=timestamp, sensor_id=sensor_id.astype(np.int8), start=start, end=end,
-        odometry_index=odometry_index, image_name=[str(s.get("image_name", "")) for _, s in chain],
+        odometry_index=odometry_index, image_name=[str(entries[str(c[0])].get("image_name", "")) for c in chain],
     )
 
 

@@ -71,7 +71,7 @@ PRESETS = {
     "smoke": Preset("smoke", 2, 1, 14.0, 40.0, 8.0, 15.0, 16.0, 16.0),
     "default": Preset("default", 8, 3, 60.0, 24.0, 6.0, 40.0, 60.0, 60.0),
     # Sized to the paper: ~5000 training and ~2000 validation windows of K = 100.
-    "paper": Preset("paper", 26, 10, 150.0, 24.0, 4.0, 60.0, 180.0, 180.0),
+    "paper": Preset("paper", 45, 19, 150.0, 24.0, 4.0, 60.0, 180.0, 180.0),
 }
 
 _VEHICLE_MIX = ((Label.CAR, 0.78, (4.5, 1.8)), (Label.LARGE_VEHICLE, 0.1, (5.8, 2.1)),

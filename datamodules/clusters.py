@@ -1,0 +1,335 @@
+"""Stream converted radar-cluster windows from Parquet as TensorDict batches ``[B, K]``.
+
+The dataset (see datamodules/PARQUET_SCHEMA.md) is ``<root>/<split>/<sequence>.parquet``
+plus ``<root>/manifest.json``; ``root`` is a local path or any URI pyarrow's filesystems
+understand (``s3://``, ``gs://``, ``hdfs://``; other fsspec protocols when fsspec is
+installed). Windows are sharded round-robin over DDP ranks and DataLoader workers inside
+``__iter__``, so the shards are disjoint and together cover the split; training adds a
+shuffle buffer and gives every rank the same number of windows (DDP needs equal steps).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pyarrow as pa
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+import torch
+import torch.distributed as dist
+from tensordict import TensorDict
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from datamodules import schema
+from estimators import keys
+
+# Parquet column -> (schema key, trailing shape per step)
+COLUMNS = {
+    "z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.MEASUREMENT_DIM)),
+    "R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.MEASUREMENT_DIM, schema.MEASUREMENT_DIM)),
+    "point_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
+    "dt": (keys.DT, ()),
+    "is_init": (keys.IS_INIT, (1,)),
+    "step_mask": (keys.STEP_MASK, ()),
+    "target_state": (keys.TARGET_STATE, (schema.STATE_DIM,)),
+    "target_mask": (keys.TARGET_MASK, (schema.STATE_DIM,)),
+    "target_range": (keys.TARGET_RANGE, ()),
+    "window_id": (("meta", "window_id"), ()),
+    "timestamp": (("meta", "timestamp"), ()),
+    "step": (("meta", "step"), ()),
+    "manoeuvre": (("meta", "manoeuvre"), ()),
+    "sensor_id": (("meta", "sensor_id"), ()),
+}
+FLOAT_COLUMNS = ("z", "R", "dt", "target_state", "target_range")
+
+
+def filesystem(root: str) -> tuple[pafs.FileSystem, str]:
+    """The pyarrow filesystem and path for a local path or a URI."""
+    if "://" not in str(root):
+        return pafs.LocalFileSystem(), os.path.abspath(root)
+    try:
+        return pafs.FileSystem.from_uri(str(root))
+    except pa.ArrowInvalid:
+        import fsspec  # an fsspec-only protocol
+
+        fs, path = fsspec.core.url_to_fs(str(root))
+        return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path
+
+
+def read_manifest(root: str) -> dict:
+    fs, path = filesystem(root)
+    manifest = f"{path}/manifest.json"
+    if fs.get_file_info(manifest).type != pafs.FileType.File:
+        raise FileNotFoundError(f"{root}: no converted dataset here (missing manifest.json); "
+                                "run `kalmanbench data convert SRC DST` or enable generation")
+    with fs.open_input_stream(manifest) as f:
+        return json.loads(f.read().decode())
+
+
+def split_files(root: str, split: str) -> list[str]:
+    """The split's Parquet files in name order (their names do not start with a dot)."""
+    fs, path = filesystem(root)
+    info = fs.get_file_info(pafs.FileSelector(f"{path}/{split}", allow_not_found=True))
+    names = [i.path for i in info if i.type == pafs.FileType.File and i.path.endswith(".parquet")]
+    return sorted(n for n in names if not Path(n).name.startswith("."))
+
+
+def check_file_schema(root: str, file: str) -> None:
+    """Raise ValueError naming the file and field if a Parquet file does not match the schema."""
+    fs, _ = filesystem(root)
+    with fs.open_input_file(file) as f:
+        found = pq.read_schema(f)
+    for name in COLUMNS:
+        expected = schema.SCHEMA.field(name).type
+        if name not in found.names:
+            raise ValueError(f"{file}: field {name!r} missing; expected {expected} (schema version {schema.SCHEMA_VERSION})")
+        if found.field(name).type != expected:
+            raise ValueError(f"{file}: field {name!r} is {found.field(name).type}, expected {expected}")
+
+
+def _windows_of(table: pa.Table, file: str, window: int) -> dict[str, np.ndarray]:
+    """Numpy arrays ``[n_windows, K, ...]`` from a file's rows, checked for contiguity."""
+    arrays = schema.as_arrays(table)
+    rows = len(table)
+    if rows % window:
+        raise ValueError(f"{file}: {rows} rows is not a multiple of the window length K = {window}")
+    n = rows // window
+    out = {name: a.reshape((n, window) + a.shape[1:]) for name, a in arrays.items()}
+    if n and not ((out["window_id"] == out["window_id"][:, :1]).all() and (out["step"] == np.arange(window)).all()):
+        raise ValueError(f"{file}: field 'window_id'/'step': a window's K steps must be contiguous and in step order")
+    return out
+
+
+class ClusterWindows(IterableDataset):
+    """Batches of windows of one split, sharded by DDP rank and DataLoader worker.
+
+    Args:
+        root: the converted dataset (local path or URI).
+        split: ``train``, ``validation``, ``eight`` or ``follow``.
+        window: K, from the manifest.
+        batch_size: windows per batch.
+        shuffle: shuffle file order (per epoch) and windows (buffer); training only.
+        shuffle_buffer: windows held for shuffling.
+        seed: base seed; the epoch is added (:meth:`set_epoch`).
+        total_windows: if given (training), every shard yields ``total_windows // shards``
+            windows, so all DDP ranks take the same number of steps (DDP needs that);
+            otherwise every window of the split exactly once over all shards.
+        dtype: floating dtype of the batches.
+
+    Example:
+        >>> ds = ClusterWindows("clusters", "validation", window=100, batch_size=8)  # doctest: +SKIP
+        >>> next(iter(ds))[keys.MEASUREMENT_Z].shape                                  # doctest: +SKIP
+        torch.Size([8, 100, 4, 4])
+    """
+
+    def __init__(self, root: str, split: str, window: int, batch_size: int, shuffle: bool = False,
+                 shuffle_buffer: int = 1024, seed: int = 0, total_windows: int | None = None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        super().__init__()
+        self.root, self.split, self.window, self.batch_size = root, split, window, batch_size
+        self.shuffle, self.shuffle_buffer, self.seed = shuffle, shuffle_buffer, seed
+        self.total_windows, self.dtype = total_windows, dtype
+        self.files = split_files(root, split)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    @staticmethod
+    def shard() -> tuple[int, int, int, int]:
+        """``(rank, world_size, worker_id, num_workers)`` of the calling process."""
+        rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+        info = get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        return rank, world, worker, workers
+
+    def _my_windows(self, shard_id: int, n_shards: int) -> Iterator[tuple[dict, int]]:
+        files = list(self.files)
+        if self.shuffle:  # the same permutation on every shard keeps the round-robin disjoint
+            np.random.default_rng([self.seed, self.epoch]).shuffle(files)
+        fs, _ = filesystem(self.root)
+        counter = 0
+        for file in files:
+            with fs.open_input_file(file) as f:
+                table = pq.read_table(f, columns=list(COLUMNS))
+            arrays = _windows_of(table, file, self.window)
+            n = len(arrays["window_id"])
+            first = (shard_id - counter) % n_shards
+            for index in range(first, n, n_shards):
+                yield arrays, index
+            counter += n
+
+    def _shuffled(self, windows: Iterator, rng: np.random.Generator) -> Iterator:
+        buffer = []
+        for item in windows:
+            if len(buffer) < self.shuffle_buffer:
+                buffer.append(item)
+                continue
+            slot = rng.integers(len(buffer))
+            yield buffer[slot]
+            buffer[slot] = item
+        rng.shuffle(buffer)
+        yield from buffer
+
+    def __iter__(self) -> Iterator[TensorDict]:
+        rank, world, worker, workers = self.shard()
+        n_shards, shard_id = world * workers, rank * workers + worker
+        quota = None if self.total_windows is None else self.total_windows // n_shards
+        windows = self._my_windows(shard_id, n_shards)
+        if self.shuffle:
+            windows = self._shuffled(windows, np.random.default_rng([self.seed, self.epoch, shard_id]))
+        batch, delivered = [], 0
+        for item in windows:
+            if quota is not None and delivered >= quota:
+                break
+            batch.append(item)
+            delivered += 1
+            if len(batch) == self.batch_size:
+                yield self.collate(batch)
+                batch = []
+        if batch:
+            yield self.collate(batch)
+
+    def collate(self, items: Sequence[tuple[dict, int]]) -> TensorDict:
+        """Stack windows into a ``[B, K]`` TensorDict with the schema's keys."""
+        batch = len(items)
+        fields = {}
+        for name, (key, shape) in COLUMNS.items():
+            stacked = np.stack([arrays[name][index] for arrays, index in items]).reshape((batch, self.window) + shape)
+            tensor = torch.from_numpy(np.ascontiguousarray(stacked))
+            fields[key] = tensor.to(self.dtype) if name in FLOAT_COLUMNS else tensor.to(torch.int64) if tensor.dtype in (torch.int8, torch.int16, torch.int32) else tensor
+        return TensorDict(fields, batch_size=[batch, self.window])
+
+
+class RadarClusterDataModule(L.LightningDataModule):
+    """Radar-cluster windows for fit, validate, test and predict.
+
+    ``prepare_data`` simulates (preset ``preset``) and converts the embedded synthetic
+    default when ``path`` holds no dataset yet and ``generate`` is true.
+
+    Args:
+        path: converted dataset root (local path or URI).
+        batch_size: windows per batch.
+        num_workers: DataLoader worker processes.
+        shuffle_buffer: windows held for shuffling the training split.
+        seed: data-order seed (and simulation seed when generating).
+        generate: simulate and convert when ``path`` has no dataset (local paths only).
+        preset: simulation preset for generation (``smoke``, ``default``, ``paper``).
+        raw_path: where generation writes the RadarScenes layout (default ``<path>-raw``).
+        convert_workers: processes for the conversion.
+        train_split, val_split: split names for fit.
+        test_splits: the splits ``test`` evaluates, one dataloader each.
+        predict_split: the split ``predict`` writes estimates for.
+        pin_memory: pin batches for fast host-to-GPU copies.
+        precision: ``float32`` or ``float64`` batches.
+
+    Example:
+        >>> dm = RadarClusterDataModule("clusters", preset="smoke")  # doctest: +SKIP
+        >>> dm.prepare_data(); dm.setup("fit")                       # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        path: str = "data/clusters",
+        batch_size: int = 32,
+        num_workers: int = 0,
+        shuffle_buffer: int = 1024,
+        seed: int = 0,
+        generate: bool = True,
+        preset: str = "default",
+        raw_path: str | None = None,
+        convert_workers: int = 1,
+        train_split: str = "train",
+        val_split: str = "validation",
+        test_splits: list[str] | None = None,
+        predict_split: str = "validation",
+        pin_memory: bool = True,
+        precision: str = "float32",
+    ) -> None:
+        super().__init__()
+        if precision not in ("float32", "float64"):
+            raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: {batch_size}, expected >= 1")
+        self.path, self.batch_size, self.num_workers = str(path), batch_size, num_workers
+        self.shuffle_buffer, self.seed, self.generate, self.preset = shuffle_buffer, seed, generate, preset
+        self.raw_path = raw_path or f"{str(path).rstrip('/')}-raw"
+        self.convert_workers = convert_workers
+        self.train_split, self.val_split, self.predict_split = train_split, val_split, predict_split
+        self.test_splits = list(test_splits) if test_splits is not None else ["validation", "eight", "follow"]
+        self.pin_memory, self.dtype = pin_memory, getattr(torch, precision)
+        self.manifest: dict | None = None
+
+    def prepare_data(self) -> None:
+        try:
+            read_manifest(self.path)
+            return
+        except FileNotFoundError:
+            if not self.generate:
+                raise FileNotFoundError(
+                    f"data path {self.path!r} holds no converted dataset (no manifest.json) and generation is "
+                    "disabled; point data.path at a dataset made by `kalmanbench data convert`, or set "
+                    "data.generate=true to simulate one") from None
+            if "://" in self.path:
+                raise FileNotFoundError(f"data path {self.path!r} holds no dataset; generation writes local paths only") from None
+        from datamodules.convert import convert_dataset
+        from datamodules.simulate import simulate_dataset
+
+        raw = Path(self.raw_path)
+        if not (raw / "sequences.json").is_file():
+            simulate_dataset(raw, preset=self.preset, seed=self.seed)
+        convert_dataset(raw, self.path, workers=self.convert_workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        self.manifest = read_manifest(self.path)
+        if self.manifest.get("schema_version") != schema.SCHEMA_VERSION:
+            raise ValueError(f"{self.path}/manifest.json: field 'schema_version' is {self.manifest.get('schema_version')}, "
+                             f"expected {schema.SCHEMA_VERSION}; reconvert the dataset")
+        self.window = int(self.manifest["parameters"]["window"])
+        needed = {"fit": [self.train_split, self.val_split], "validate": [self.val_split], "test": self.test_splits,
+                  "predict": [self.predict_split]}.get(stage, [self.train_split, self.val_split, *self.test_splits])
+        for split in needed:
+            files = split_files(self.path, split)
+            if not files:
+                raise FileNotFoundError(f"{self.path}/{split}: split {split!r} has no Parquet files; "
+                                        f"the dataset has {sorted(self.manifest.get('splits', {}))}")
+            check_file_schema(self.path, files[0])
+
+    @property
+    def measurement_dim(self) -> int:
+        return schema.MEASUREMENT_DIM
+
+    @property
+    def state_dim(self) -> int:
+        return schema.STATE_DIM
+
+    def set_epoch(self, epoch: int) -> None:
+        loader = getattr(self, "_train_loader", None)
+        if loader is not None:
+            loader.dataset.set_epoch(epoch)
+
+    def _loader(self, split: str, train: bool) -> DataLoader:
+        total = self.manifest["splits"][split]["windows"] if train else None
+        dataset = ClusterWindows(self.path, split, self.window, self.batch_size, shuffle=train,
+                                 shuffle_buffer=self.shuffle_buffer, seed=self.seed, total_windows=total, dtype=self.dtype)
+        return DataLoader(dataset, batch_size=None, num_workers=self.num_workers,
+                          pin_memory=self.pin_memory and torch.cuda.is_available(),
+                          persistent_workers=False)
+
+    def train_dataloader(self) -> DataLoader:
+        self._train_loader = self._loader(self.train_split, train=True)
+        return self._train_loader
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_split, train=False)
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return [self._loader(split, train=False) for split in self.test_splits]
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.predict_split, train=False)
