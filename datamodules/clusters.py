@@ -105,6 +105,11 @@ def _windows_of(table: pa.Table, file: str, window: int) -> dict[str, np.ndarray
     return out
 
 
+def _already_batched(batch: TensorDict) -> TensorDict:
+    """DataLoader collate for datasets that yield whole batches (the default would unpack them)."""
+    return batch
+
+
 class ClusterWindows(IterableDataset):
     """Batches of windows of one split, sharded by DDP rank and DataLoader worker.
 
@@ -317,7 +322,7 @@ class RadarClusterDataModule(L.LightningDataModule):
         total = self.manifest["splits"][split]["windows"] if train else None
         dataset = ClusterWindows(self.path, split, self.window, self.batch_size, shuffle=train,
                                  shuffle_buffer=self.shuffle_buffer, seed=self.seed, total_windows=total, dtype=self.dtype)
-        return DataLoader(dataset, batch_size=None, num_workers=self.num_workers,
+        return DataLoader(dataset, batch_size=None, collate_fn=_already_batched, num_workers=self.num_workers,
                           pin_memory=self.pin_memory and torch.cuda.is_available(),
                           persistent_workers=False)
 

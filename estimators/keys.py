@@ -40,6 +40,8 @@ IS_INIT = "is_init"  # [*B, 1] bool: this step starts a track (torchrl's convent
 TARGET_STATE = ("target", "state")  # [*B, 6] ground truth
 TARGET_MASK = ("target", "mask")  # [*B, 6] bool: which components of it are known
 TARGET_RANGE = ("target", "range")  # [*B] distance ego -> object, for the loss weight
+# Which steps are real: false at the padded tail of a short window. Absent means all real.
+STEP_MASK = "step_mask"  # [*B] bool
 
 # --- outputs shared by every estimator ------------------------------------------------
 PRIOR_STATE = ("prior", "state")  # [*B, 6] after predict

@@ -1,0 +1,156 @@
+"""One LightningModule for every estimator: training is rollout + loss, evaluation the metrics.
+
+The estimator is injected, so a YAML ``class_path`` swaps the Kalman filter, the IMM and
+KalmanNet without touching the trainer. An estimator with nothing to learn refuses ``fit``
+unless its noise intensities (or the IMM's transition matrix) are marked learnable; then
+``fit`` tunes them by gradient descent through the same loop that trains KalmanNet.
+"""
+
+from __future__ import annotations
+
+import math
+
+import lightning as L
+import torch
+from tensordict import TensorDictBase
+
+from estimators import keys
+from estimators.base import Estimator
+from estimators.losses import DistanceWeightedLoss
+from estimators.metrics import EstimationMetrics
+from estimators.rollout import rollout
+
+TARGET_KEYS = ("target", keys.STEP_MASK)
+
+
+class EstimatorTask(L.LightningModule):
+    """Train and evaluate an :class:`~estimators.base.Estimator` on ``[B, K]`` window batches.
+
+    Args:
+        estimator: the estimator (``class_path`` in a recipe).
+        loss: the training loss (default: the paper's distance-weighted position MSE,
+            masked over padded steps).
+        learning_rate: Adam's learning rate (the paper trains with Adam).
+        weight_decay: Adam's weight decay.
+        max_grad_norm: gradient-norm clipping bound (None: no clipping). A step whose loss
+            or gradient is not finite is skipped on every rank, and counted.
+        precision: ``float32`` or ``float64``: the estimator computes in this dtype
+            (linked to the DataModule's in the CLI).
+        test_names: names of the test dataloaders, for metric names (linked to the
+            DataModule's ``test_splits`` in the CLI).
+
+    Example:
+        >>> from estimators import KalmanNet
+        >>> task = EstimatorTask(KalmanNet())
+        >>> sum(p.numel() for p in task.parameters() if p.requires_grad)
+        187788
+    """
+
+    def __init__(
+        self,
+        estimator: Estimator,
+        loss: DistanceWeightedLoss | None = None,
+        learning_rate: float = 1e-3,
+        weight_decay: float = 0.0,
+        max_grad_norm: float | None = 1.0,
+        precision: str = "float32",
+        test_names: list[str] | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(estimator, Estimator):
+            raise TypeError(f"estimator: expected an estimators.Estimator, got {type(estimator).__name__}")
+        if precision not in ("float32", "float64"):
+            raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
+        self.save_hyperparameters(ignore=["estimator", "loss"])
+        self.estimator = estimator.double() if precision == "float64" else estimator
+        self.loss = loss if loss is not None else DistanceWeightedLoss(step_mask_key=keys.STEP_MASK)
+        self.learning_rate, self.weight_decay, self.max_grad_norm = learning_rate, weight_decay, max_grad_norm
+        self.test_names = list(test_names) if test_names else ["test"]
+        self.automatic_optimization = False  # finite guards and clipping need the step in hand
+        self.val_metrics = EstimationMetrics()
+        self.test_metrics = torch.nn.ModuleList(EstimationMetrics(keep_traces=True) for _ in self.test_names)
+        self.test_results: dict[str, dict[str, float]] = {}
+        self.skipped_steps = 0
+
+    def learnable_parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.estimator.parameters() if p.requires_grad]
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and not self.learnable_parameters():
+            name = type(self.estimator).__name__
+            raise RuntimeError(
+                f"{name} has nothing to learn, so `fit` would do nothing. Mark its noise learnable "
+                "(motion models' `learnable: true`; for the IMM also `learnable_transition: true`) to tune "
+                "it by gradient descent, or run `kalmanbench validate|test` instead.")
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        for name, expected in (("measurement_dim", keys.MEASUREMENT_DIM), ("state_dim", keys.STATE_DIM)):
+            found = getattr(datamodule, name, expected)
+            if found != expected:
+                raise ValueError(f"dataset/estimator schema mismatch: the dataset's {name} is {found}, "
+                                 f"the estimators' schema expects {expected}")
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.learnable_parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
+
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        """Roll the estimator over a ``[B, K]`` batch; outputs beside the batch's targets."""
+        return rollout(self.estimator, batch).update(batch.select(*TARGET_KEYS, strict=False))
+
+    def _all_ranks(self, decision: bool) -> bool:
+        return bool(self.trainer.strategy.reduce_boolean_decision(decision, all=True))
+
+    def on_train_epoch_start(self) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if hasattr(datamodule, "set_epoch"):
+            datamodule.set_epoch(self.current_epoch)
+
+    def training_step(self, batch: TensorDictBase, batch_idx: int):
+        optimiser = self.optimizers()
+        loss = self.loss(self(batch))
+        if not self._all_ranks(math.isfinite(loss.item())):
+            return self._skip("loss")
+        optimiser.zero_grad(set_to_none=True)
+        self.manual_backward(loss)
+        params = self.learnable_parameters()
+        if self.max_grad_norm is not None:
+            norm = torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm, error_if_nonfinite=False)
+        else:
+            norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None]))
+        if not self._all_ranks(math.isfinite(norm.item())):
+            optimiser.zero_grad(set_to_none=True)
+            return self._skip("gradient")
+        optimiser.step()
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch.batch_size[0])
+        self.log("train/grad_norm", norm.detach(), batch_size=batch.batch_size[0])
+        return loss.detach()
+
+    def _skip(self, what: str) -> None:
+        self.skipped_steps += 1
+        self.log("train/skipped_steps", float(self.skipped_steps))
+        self.print(f"step {self.global_step}: non-finite {what}, optimiser step skipped")
+        return None
+
+    def validation_step(self, batch: TensorDictBase, batch_idx: int) -> None:
+        out = self(batch)
+        self.log("val/loss", self.loss(out), prog_bar=True, batch_size=batch.batch_size[0], sync_dist=True)
+        self.val_metrics.update(out)
+
+    def on_validation_epoch_end(self) -> None:
+        for name, value in self.val_metrics.compute().items():
+            self.log(f"val/{name}", value, sync_dist=False)
+        self.val_metrics.reset()
+
+    def test_step(self, batch: TensorDictBase, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self.test_metrics[dataloader_idx].update(self(batch))
+
+    def on_test_epoch_end(self) -> None:
+        self.test_results = {}
+        for name, metric in zip(self.test_names, self.test_metrics):
+            result = metric.compute()
+            self.test_results[name] = result
+            for key, value in result.items():
+                self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+
+    def predict_step(self, batch: TensorDictBase, batch_idx: int, dataloader_idx: int = 0) -> TensorDictBase:
+        out = rollout(self.estimator, batch)
+        return out.update(batch.select("meta", keys.STEP_MASK, strict=False)).cpu()

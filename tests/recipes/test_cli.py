@@ -1,0 +1,118 @@
+"""`kalmanbench fit|test|predict` on tiny data, resume, and recipe mistakes caught before training."""
+
+import math
+import os
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from recipes.cli import main
+
+CONFIGS = Path(__file__).resolve().parents[2] / "recipes" / "configs"
+QUIET = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false"]
+
+
+@pytest.fixture
+def in_tmp(tmp_path):
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    yield tmp_path
+    os.chdir(cwd)
+
+
+def _run(*argv):
+    return main(list(argv) + QUIET)
+
+
+def test_fit_kalmannet_fast_dev_run(smoke_clusters, in_tmp):
+    path, _ = smoke_clusters
+    assert _run("fit", "--config", str(CONFIGS / "kalmannet.yaml"), f"--data.path={path}", "--trainer.fast_dev_run=true") == 0
+
+
+def test_test_imm_writes_metrics(smoke_clusters, in_tmp, capsys):
+    path, _ = smoke_clusters
+    assert _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={path}") == 0
+    metrics = list(in_tmp.glob("runs/imm/version_*/metrics.csv"))
+    assert metrics, "CSV logger wrote nothing"
+    text = metrics[0].read_text()
+    for split in ("validation", "eight", "follow"):
+        assert f"test/{split}/position_rmse" in text
+    header, row = text.strip().splitlines()[:2]
+    values = dict(zip(header.split(","), row.split(",")))
+    assert 0 < float(values["test/eight/position_rmse"]) < 50
+
+
+def test_predict_writes_parquet(smoke_clusters, in_tmp):
+    path, manifest = smoke_clusters
+    assert _run("predict", "--config", str(CONFIGS / "kf.yaml"), f"--data.path={path}") == 0
+    table = pq.read_table(in_tmp / "runs/kf/predictions/predictions-rank0.parquet")
+    assert table.num_rows == manifest["splits"]["validation"]["windows"] * manifest["parameters"]["window"]
+    state = table.column("posterior_state").combine_chunks().flatten().to_numpy().reshape(-1, 6)
+    assert all(math.isfinite(v) for v in state[:, :2].ravel())
+    assert not list((in_tmp / "runs/kf/predictions").glob(".*tmp*"))
+
+
+def test_resume_continues_the_run(smoke_clusters, in_tmp):
+    path, _ = smoke_clusters
+    common = ["fit", "--config", str(CONFIGS / "kalmannet.yaml"), f"--data.path={path}", "--trainer.limit_val_batches=1",
+              "--trainer.logger=false", "--trainer.callbacks=[]", "--trainer.enable_checkpointing=true",
+              "--trainer.default_root_dir=ck"]
+    assert _run(*common, "--trainer.max_steps=2") == 0
+    first = sorted(in_tmp.glob("ck/checkpoints/*.ckpt"))
+    assert first
+    state = torch.load(first[-1], weights_only=False)
+    assert state["global_step"] == 2
+    assert _run(*common, "--trainer.max_steps=4", f"--ckpt_path={first[-1]}") == 0
+    resumed = torch.load(sorted(in_tmp.glob("ck/checkpoints/*step=4*.ckpt"))[-1], weights_only=False)
+    assert resumed["global_step"] == 4
+    # Adam's step counter carried over: 2 steps before, 2 after.
+    adam_steps = {float(s["step"]) for s in resumed["optimizer_states"][0]["state"].values()}
+    assert adam_steps == {4.0}
+
+
+def test_unknown_estimator_class(smoke_clusters, in_tmp, capsys):
+    path, _ = smoke_clusters
+    with pytest.raises(SystemExit) as exit_info:
+        _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={path}", "--model.estimator=estimators.NoSuchFilter")
+    assert exit_info.value.code != 0
+    assert "NoSuchFilter" in capsys.readouterr().err
+
+
+def test_missing_dataset_without_generation(in_tmp, capsys):
+    code = _run("test", "--config", str(CONFIGS / "imm.yaml"), "--data.path=nothing-here", "--data.generate=false")
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "nothing-here" in err and "generate" in err
+
+
+def test_fit_refuses_an_estimator_with_nothing_to_learn(smoke_clusters, in_tmp, capsys):
+    path, _ = smoke_clusters
+    assert _run("fit", "--config", str(CONFIGS / "kf.yaml"), f"--data.path={path}", "--trainer.fast_dev_run=true") == 1
+    assert "nothing to learn" in capsys.readouterr().err
+
+
+def test_fit_tunes_a_learnable_kalman_filter(smoke_clusters, in_tmp):
+    path, _ = smoke_clusters
+    code = _run("fit", "--config", str(CONFIGS / "kf.yaml"), f"--data.path={path}", "--trainer.fast_dev_run=true",
+                "--model.estimator.init_args.motion.init_args.learnable=true")
+    assert code == 0
+
+
+def test_schema_mismatch_is_named(smoke_clusters, tmp_path, in_tmp, capsys):
+    import shutil
+
+    import pyarrow as pa
+
+    path, _ = smoke_clusters
+    broken = tmp_path / "broken"
+    shutil.copytree(path, broken)
+    for file in (broken / "validation").glob("*.parquet"):
+        table = pq.read_table(file)
+        z = table.column("z").combine_chunks().flatten().to_numpy()
+        narrow = pa.FixedSizeListArray.from_arrays(pa.array(z.reshape(-1, 16)[:, :12].reshape(-1)), 12)
+        pq.write_table(table.set_column(table.schema.get_field_index("z"), "z", narrow), file)
+    assert _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={broken}") == 1
+    err = capsys.readouterr().err
+    assert "'z'" in err and "validation" in err
