@@ -17,6 +17,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -72,6 +73,7 @@ def _tree_rss_kb(root_pid: int) -> int:
 def measure(src: Path, sequences: list[str], workers: int) -> dict:
     """Convert ``sequences`` of ``src`` in a subprocess; wall time and peak tree RSS."""
     dst = Path(tempfile.mkdtemp(prefix="kb_convert_"))
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     code = _CHILD.format(repo=str(REPO), src=str(src), dst=str(dst / "out"), workers=workers, sequences=sequences)
     process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     peak = 0
@@ -92,7 +94,10 @@ def measure(src: Path, sequences: list[str], workers: int) -> dict:
     if process.returncode != 0:
         raise RuntimeError(f"conversion failed with exit status {process.returncode}")
     result = json.loads(out.strip().splitlines()[-1])
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     result["peak_mb"] = peak / 1024
+    # CPU seconds of the whole tree (pool workers are reaped by the child, so included).
+    result["cpu_seconds"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return result
 
 
@@ -114,15 +119,19 @@ def main(argv=None) -> int:
     print(f"corpus: {src} (preset {args.preset}, seed {args.seed}; ready in {time.perf_counter() - start:.1f} s)")
     names = RadarScenes(src).sequence_names()
     print(f"machine: {os.cpu_count()} CPUs; workers={args.workers}; window K=100")
-    print(f"{'sequences':>9} {'points':>11} {'seconds':>8} {'points/s':>10} {'vs 2M/s':>8} {'peak MB':>8} {'vs 2GB':>7} windows")
+    print(f"load average before: {os.getloadavg()[0]:.2f} (other processes share these CPUs)")
+    print(f"{'sequences':>9} {'points':>11} {'seconds':>8} {'points/s':>10} {'vs 2M/s':>8} {'CPU s':>6} "
+          f"{'pts/CPU-s':>10} {'peak MB':>8} {'vs 2GB':>7} windows")
     rows = []
     for fraction in sorted(args.fractions):
         subset = names[: max(1, math.ceil(fraction * len(names)))]
         r = measure(src, subset, args.workers)
         rate = r["points"] / r["seconds"]
         rows.append(r)
+        per_cpu = r["points"] / max(r["cpu_seconds"], 1e-9)
         print(f"{len(subset):>9} {r['points']:>11,} {r['seconds']:>8.2f} {rate:>10.3g} {rate / TARGET_POINTS_PER_S:>7.2f}x "
-              f"{r['peak_mb']:>8.0f} {r['peak_mb'] / MEMORY_BOUND_MB:>6.2f}x {r['splits']}")
+              f"{r['cpu_seconds']:>6.1f} {per_cpu:>10.3g} {r['peak_mb']:>8.0f} {r['peak_mb'] / MEMORY_BOUND_MB:>6.2f}x "
+              f"{r['splits']}")
     if len(rows) >= 2:
         n = [r["points"] for r in rows]
         t = [r["seconds"] for r in rows]
@@ -131,9 +140,12 @@ def main(argv=None) -> int:
         intercept = mean_t - slope * mean_n
         seconds = intercept + slope * RADARSCENES_POINTS
         peaks = [r["peak_mb"] for r in rows]
+        per_cpu = sum(n) / sum(r["cpu_seconds"] for r in rows)
+        print(f"CPU cost: {per_cpu:.3g} points per CPU-second; on {args.workers} uncontended cores "
+              f"<= {per_cpu * args.workers:.3g} points/s ({per_cpu * args.workers / TARGET_POINTS_PER_S:.2f}x target)")
         growth = (peaks[-1] - peaks[0]) / (n[-1] - n[0]) * 1e7
         print(f"fit: t = {intercept:.2f} s + N / {1 / slope:.3g} points/s (marginal rate)")
-        print(f"RadarScenes size (1e8 points, extrapolated): {seconds:.0f} s, {RADARSCENES_POINTS / seconds:.3g} points/s "
+        print(f"RadarScenes size (1e8 points, extrapolated): {seconds:.0f} s, {RADARSCENES_POINTS / seconds:.3g} points/s wall "
               f"({RADARSCENES_POINTS / seconds / TARGET_POINTS_PER_S:.2f}x target)")
         print(f"peak memory: {min(peaks):.0f}..{max(peaks):.0f} MB over {n[0]:,}..{n[-1]:,} points "
               f"(growth {growth:+.0f} MB per 1e7 points; one sequence per worker in memory, so flat in corpus size)")

@@ -51,7 +51,7 @@ def sequence_to_car(x_seq, y_seq, ego_x, ego_y, ego_yaw):
 
     Example:
         >>> x, y = sequence_to_car(3.0, 4.0, 3.0, 4.0, 1.0)
-        >>> float(x), float(y)
+        >>> round(float(x), 9), round(float(y), 9)
         (0.0, 0.0)
     """
     c, s = np.cos(ego_yaw), np.sin(ego_yaw)

@@ -8,7 +8,7 @@ Example:
     >>> from datamodules.layout import Label, RadarNoise
     >>> int(Label.TRUCK)
     2
-    >>> round(RadarNoise().azimuth_std(0.0), 5)
+    >>> round(float(RadarNoise().azimuth_std(0.0)), 5)
     0.00873
 """
 
@@ -127,7 +127,7 @@ class RadarNoise:
 
     Example:
         >>> noise = RadarNoise()
-        >>> noise.azimuth_std(noise.fov_half) > noise.azimuth_std(0.0)
+        >>> bool(noise.azimuth_std(noise.fov_half) > noise.azimuth_std(0.0))
         True
     """
 
