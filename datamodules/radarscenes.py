@@ -2,9 +2,10 @@
 
 The dataset root is the folder holding ``sequences.json`` (the official download has it
 in ``RadarScenes/data/``; passing ``RadarScenes/`` also works). Sequences live in
-``<root>/<sequence>/`` with ``radar_data.h5``, ``scenes.json`` and ``camera/``;
-``sensors.json`` sits next to ``sequences.json`` (absent: the official default
-mountings, as in ``radar_scenes.sensors.get_mounting``).
+``<root>/<sequence>/`` (or ``<root>/data/<sequence>/``) with ``radar_data.h5``,
+``scenes.json`` and ``camera/``; ``sensors.json`` (or ``sensor.json``) sits next to
+``sequences.json`` (absent: the official default mountings, as in
+``radar_scenes.sensors.get_mounting``).
 
 Every field is cast on read to a fixed dtype (timestamps int64 microseconds, sensor and
 label ids int8, floats float64, ids bytes), so nothing downstream depends on the file's
@@ -141,6 +142,8 @@ class RadarScenes:
 
     def _read_mountings(self) -> tuple[dict[int, tuple[float, float, float]], str]:
         path = self.root / layout.SENSORS_JSON
+        if not path.is_file() and (self.root / "sensor.json").is_file():  # the website's spelling
+            path = self.root / "sensor.json"
         if not path.is_file():
             return dict(layout.DEFAULT_MOUNTINGS), "default"
         content = _load_json(path)
@@ -167,7 +170,11 @@ class RadarScenes:
         return sorted(names, key=natural)
 
     def sequence_dir(self, name: str) -> Path:
-        return self.root / name
+        """``<root>/<name>`` (official: next to sequences.json), else ``<root>/data/<name>``."""
+        beside = self.root / name
+        if beside.is_dir() or not (self.root / layout.DATA_DIR / name).is_dir():
+            return beside
+        return self.root / layout.DATA_DIR / name
 
     def ground_truth_path(self, name: str) -> Path | None:
         """The simulator's ground-truth Parquet of a sequence, if there is one."""

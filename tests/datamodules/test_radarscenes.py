@@ -151,3 +151,15 @@ def test_real_layout_variants_are_accepted(copy_root):
     seq = dataset.read_sequence("sequence_1")
     np.testing.assert_array_equal(seq.radar["track_id"], original.radar["track_id"])
     np.testing.assert_array_equal(seq.radar["label_id"], original.radar["label_id"])
+
+
+def test_design_layout_with_sequences_under_data_is_read_too(smoke_root, tmp_path):
+    """sequences.json at the root and sequences in data/<sequence>/ (DESIGN.md's wording)."""
+    root = tmp_path / "flat"
+    shutil.copytree(smoke_root / "data", root / "data")
+    shutil.move(root / "data" / "sequences.json", root / "sequences.json")
+    shutil.move(root / "data" / "sensors.json", root / "sensor.json")
+    dataset = RadarScenes(root)
+    assert dataset.mounting_source.endswith("sensor.json")
+    seq = dataset.read_sequence("sequence_1")
+    assert seq.path == root / "data" / "sequence_1" and seq.rows_total > 0
