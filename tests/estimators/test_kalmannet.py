@@ -349,3 +349,54 @@ def test_guarded_step_skips_non_finite_loss_and_gradient():
     loss = knet.run_sequence(seq)[keys.POSTERIOR_STATE].square().sum() * 1e6
     report = guarded_step(loss, optimiser, knet.parameters(), max_norm=1.0)
     assert report.stepped and report.grad_norm > 1.0  # clipped, not skipped
+
+
+# --- learning ----------------------------------------------------------------------------
+
+
+def _position_mse_db(estimate, sequence) -> float:
+    error = (estimate[..., :2] - sequence[keys.TARGET_STATE][..., :2]).square().sum(-1).mean()
+    return 10 * math.log10(error.item())
+
+
+FIXED_R = torch.diag(torch.tensor([0.3, 0.3, 0.2, 0.2]))
+
+
+def _with_known_noise(sequence, seed: int):
+    """The same truth, measured with one fixed, known ``R`` (KalmanNet does not see R)."""
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(sequence[keys.MEASUREMENT_Z].shape, generator=g) @ torch.linalg.cholesky(FIXED_R).mT
+    sequence[keys.MEASUREMENT_Z] = sequence[keys.TARGET_STATE][..., None, :4] + noise
+    sequence[keys.MEASUREMENT_R] = FIXED_R.expand_as(sequence[keys.MEASUREMENT_R]).clone()
+    return sequence
+
+
+def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter():
+    """Seeded short training on linear CA data with known noise (~15-40 s on this machine).
+
+    The truth is the KF's model (CA, acceleration-increment std 0.5, fixed R), so the KF is
+    optimal. Measured: gap 0.4 dB after 75 Adam steps, 0.1-0.3 dB after 150-450; with the
+    default per-point random R (which KalmanNet cannot see) the gap levels off near 1 dB.
+    """
+    from estimators.losses import distance_weighted_position_mse
+
+    torch.manual_seed(0)
+    data = dict(steps=40, n_points=1, missed_probability=0.05)
+    held_out = _with_known_noise(random_sequence(batch=256, seed=10_000, **data), seed=10_001)
+    kf = KalmanFilter(motion=ConstantAcceleration(noise_std=0.5), initial_acceleration_std=1.0)
+    knet = KalmanNet(validate=False)
+    with torch.no_grad():
+        kf_db = _position_mse_db(rollout(kf, held_out)[keys.POSTERIOR_STATE], held_out)
+        untrained_db = _position_mse_db(knet.run_sequence(held_out)[keys.POSTERIOR_STATE], held_out)
+    optimiser = torch.optim.Adam(knet.parameters(), lr=1e-3)
+    for iteration in range(100):
+        batch = _with_known_noise(random_sequence(batch=32, seed=iteration, **data), seed=20_000 + iteration)
+        out = knet.run_sequence(batch)
+        loss = distance_weighted_position_mse(out[keys.POSTERIOR_STATE], batch[keys.TARGET_STATE], batch[keys.TARGET_RANGE])
+        assert guarded_step(loss, optimiser, knet.parameters(), max_norm=1.0).stepped
+    with torch.no_grad():
+        trained_db = _position_mse_db(knet.run_sequence(held_out)[keys.POSTERIOR_STATE], held_out)
+    print(f"KF {kf_db:.2f} dB, untrained {untrained_db:.2f} dB, trained {trained_db:.2f} dB, gap {trained_db - kf_db:.2f} dB")
+    assert trained_db - kf_db < 1.5
+    assert trained_db > kf_db - 0.1  # nobody beats the optimal filter (sanity of the comparison)
+    assert untrained_db - trained_db > 10.0
