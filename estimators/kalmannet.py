@@ -115,15 +115,31 @@ class GainNetwork(nn.Module):
         hidden_s: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Features F1–F4 (normalised) and hidden states in; ``(gain, h_Q, h_Σ, h_S)`` out."""
-        hidden_q = self.gru_q(self.fc5(update_diff), hidden_q)
-        out_sigma = self.gru_sigma(torch.cat([hidden_q, self.fc6(evolution_diff)], -1), hidden_sigma)
-        in_s = torch.cat([self.fc1(out_sigma), self.fc7(torch.cat([obs_diff, innovation], -1))], -1)
-        hidden_s = self.gru_s(in_s, hidden_s)
-        gain = self.fc2(torch.cat([out_sigma, hidden_s], -1))
+        # Functional calls on the modules' own parameters: the same arithmetic as calling
+        # the modules, without ~26 Python module dispatches per update (the per-step
+        # overhead that dominates at small batch).
+        hidden_q = _gru(self.gru_q, _dense(self.fc5, update_diff), hidden_q)
+        out_sigma = _gru(self.gru_sigma, torch.cat([hidden_q, _dense(self.fc6, evolution_diff)], -1), hidden_sigma)
+        in_s = torch.cat([_dense(self.fc1, out_sigma), _dense(self.fc7, torch.cat([obs_diff, innovation], -1))], -1)
+        hidden_s = _gru(self.gru_s, in_s, hidden_s)
+        fc2_hidden, fc2_out = self.fc2[0], self.fc2[2]
+        hidden_fc2 = nnf.linear(torch.cat([out_sigma, hidden_s], -1), fc2_hidden.weight, fc2_hidden.bias).relu_()
+        gain = nnf.linear(hidden_fc2, fc2_out.weight, fc2_out.bias)
         # Backward flow: FC4's output, not the Σ-GRU's, is the next h_Σ (the reference).
-        out_fc3 = self.fc3(torch.cat([hidden_s, gain], -1))
-        hidden_sigma = self.fc4(torch.cat([out_sigma, out_fc3], -1))
+        out_fc3 = _dense(self.fc3, torch.cat([hidden_s, gain], -1))
+        hidden_sigma = _dense(self.fc4, torch.cat([out_sigma, out_fc3], -1))
         return gain.view(-1, self.state_dim, self.measurement_dim), hidden_q, hidden_sigma, hidden_s
+
+
+def _dense(block: nn.Sequential, x: Tensor) -> Tensor:
+    """``block`` = Linear + ReLU, applied functionally (ReLU in place on the fresh output)."""
+    linear = block[0]
+    return nnf.linear(x, linear.weight, linear.bias).relu_()
+
+
+def _gru(cell: nn.GRUCell, x: Tensor, hidden: Tensor) -> Tensor:
+    """``cell(x, hidden)`` without the module call (the same ATen kernel nn.GRUCell uses)."""
+    return torch.gru_cell(x, hidden, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
 
 
 def _normalise(x: Tensor) -> Tensor:
@@ -150,7 +166,9 @@ class KalmanNet(Estimator):
     point. Writes the schema's prior, posterior and innovation keys with the covariances
     the gains imply (acceleration block NaN, marked unknown in ``("posterior",
     "covariance_known")``; prior covariance likewise NaN where unknown), and its own state
-    under ``("kalmannet", ...)``.
+    under ``("kalmannet", ...)``. ``forward`` is one step; :meth:`run_sequence` is the fast
+    path over a whole ``[*B, T]`` sequence (the same numbers as
+    :func:`~estimators.rollout.rollout`), and what training should call.
 
     Args:
         motion: the motion model giving ``F(dt)`` (default
