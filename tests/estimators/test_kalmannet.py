@@ -371,7 +371,17 @@ def _with_known_noise(sequence, seed: int):
     return sequence
 
 
-def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter():
+@pytest.fixture
+def one_thread():
+    """Small per-step ops on shared cores: a second OpenMP thread that gets descheduled
+    stalls every op at its barrier (measured: 10-100x slower under load), one never does."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread):
     """Seeded short training on linear CA data with known noise (~15-40 s on this machine).
 
     The truth is the KF's model (CA, acceleration-increment std 0.5, fixed R), so the KF is
