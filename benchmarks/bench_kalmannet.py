@@ -2,7 +2,8 @@
 
 Measures sequences per second for T = 100 at batch 32 and 256, with one and with four real
 points per step, training (forward, the paper's loss, backward, Adam step) and inference
-(``torch.inference_mode``), all in one run, and prints them beside the reference
+(``torch.inference_mode``, the schema's full output including the implied covariances),
+all in one run, and prints them beside the reference
 KalmanNet's numbers on this class of machine (DESIGN.md, "Speed") as ratios. The network's
 FLOP/s is printed beside a plain 2048³ float32 matmul and an FC2-shaped product measured in
 the same run, so the distance to the machine's limit is visible.
@@ -150,7 +151,8 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
             seq = sequence(batch, points, steps, seed=batch + points)
 
             def train():
-                out = knet.run_sequence(seq)
+                # A state loss needs no covariances (run_sequence(covariances=False)).
+                out = knet.run_sequence(seq, covariances=False)
                 loss = distance_weighted_position_mse(out[keys.POSTERIOR_STATE], seq[keys.TARGET_STATE], seq[keys.TARGET_RANGE])
                 loss.backward()
                 optimiser.step()

@@ -48,11 +48,21 @@ def _symmetrise(matrix: Tensor) -> Tensor:
     return 0.5 * (matrix + matrix.mT)
 
 
+def cholesky_checked(matrix: Tensor) -> tuple[Tensor, Tensor]:
+    """``(L, valid)`` for ``[*B, d, d]``: valid where finite and positive definite; ``L = I`` elsewhere.
+
+    The factor is checked (LAPACK's info and a finite diagonal) instead of the input, which
+    saves a pass over every matrix; NaN input simply fails.
+    """
+    factor = torch.linalg.cholesky_ex(matrix)
+    valid = (factor.info == 0) & torch.isfinite(torch.diagonal(factor.L, dim1=-2, dim2=-1)).all(-1)
+    eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device)
+    return torch.where(valid[..., None, None], factor.L, eye), valid
+
+
 def is_positive_definite(matrix: Tensor) -> Tensor:
     """``[*B, d, d] -> [*B]`` bool: finite and Cholesky-factorisable."""
-    finite = torch.isfinite(matrix).flatten(-2).all(-1)
-    safe = torch.where(finite[..., None, None], matrix, torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device))
-    return finite & (torch.linalg.cholesky_ex(safe).info == 0)
+    return cholesky_checked(matrix)[1]
 
 
 class ImpliedCovariance(NamedTuple):
@@ -66,6 +76,7 @@ class ImpliedCovariance(NamedTuple):
         posterior_cross: ``P⁺[4:6, :4] = K[4:6]R``, ``[*B, 2, 4]``.
         innovation_valid: ``[*B]`` bool, ``S`` positive definite (and ``I − HK`` invertible).
         posterior_valid: ``[*B]`` bool, ``HKR`` positive definite.
+        innovation_cholesky: the Cholesky factor of ``S`` where valid, ``I`` elsewhere.
     """
 
     innovation_covariance: Tensor
@@ -75,6 +86,7 @@ class ImpliedCovariance(NamedTuple):
     posterior_cross: Tensor
     innovation_valid: Tensor
     posterior_valid: Tensor
+    innovation_cholesky: Tensor
 
 
 def implied_covariance(gain: Tensor, R: Tensor) -> ImpliedCovariance:
@@ -87,8 +99,8 @@ def implied_covariance(gain: Tensor, R: Tensor) -> ImpliedCovariance:
     eye = torch.eye(N_OBS, dtype=gain.dtype, device=gain.device)
     solved = torch.linalg.solve_ex(eye - observed_gain, R)
     invertible = solved.info == 0
-    nan = torch.full_like(solved.result, math.nan)
-    innovation_covariance = _symmetrise(torch.where(invertible[..., None, None], solved.result, nan))
+    innovation_covariance = _symmetrise(torch.where(invertible[..., None, None], solved.result, math.nan))
+    innovation_cholesky, innovation_valid = cholesky_checked(innovation_covariance)
     posterior_observed = _symmetrise(observed_gain @ R)
     return ImpliedCovariance(
         innovation_covariance=innovation_covariance,
@@ -96,8 +108,9 @@ def implied_covariance(gain: Tensor, R: Tensor) -> ImpliedCovariance:
         prior_cross=acceleration_gain @ innovation_covariance,
         posterior_observed=posterior_observed,
         posterior_cross=acceleration_gain @ R,
-        innovation_valid=invertible & is_positive_definite(innovation_covariance),
+        innovation_valid=invertible & innovation_valid,
         posterior_valid=is_positive_definite(posterior_observed),
+        innovation_cholesky=innovation_cholesky,
     )
 
 
@@ -123,15 +136,16 @@ def gaussian_log_likelihood(residual: Tensor, covariance: Tensor) -> tuple[Tenso
     Returns:
         ``(log_likelihood, valid)``: NaN where ``S`` is not positive definite (``valid`` False).
     """
-    eye = torch.eye(covariance.shape[-1], dtype=covariance.dtype, device=covariance.device)
-    finite = torch.isfinite(covariance).flatten(-2).all(-1)
-    factor = torch.linalg.cholesky_ex(torch.where(finite[..., None, None], covariance, eye))
-    valid = finite & (factor.info == 0)
-    cholesky = torch.where(valid[..., None, None], factor.L, eye)
+    cholesky, valid = cholesky_checked(covariance)
+    return log_likelihood_from_cholesky(residual, cholesky, valid), valid
+
+
+def log_likelihood_from_cholesky(residual: Tensor, cholesky: Tensor, valid: Tensor) -> Tensor:
+    """``log N(ν; 0, LLᵀ)``, NaN where not ``valid`` (``cholesky`` must be finite there, e.g. I)."""
     whitened = torch.linalg.solve_triangular(cholesky, residual.unsqueeze(-1), upper=False).squeeze(-1)
     log_det = 2 * torch.log(torch.diagonal(cholesky, dim1=-2, dim2=-1)).sum(-1)
-    log_likelihood = -0.5 * (whitened.square().sum(-1) + log_det + covariance.shape[-1] * LOG_2PI)
-    return torch.where(valid, log_likelihood, torch.full_like(log_likelihood, math.nan)), valid
+    log_likelihood = -0.5 * (whitened.square().sum(-1) + log_det + cholesky.shape[-1] * LOG_2PI)
+    return torch.where(valid, log_likelihood, math.nan)
 
 
 def normalised_innovation_squared(residual: Tensor, gain: Tensor, R: Tensor) -> Tensor:

@@ -42,13 +42,7 @@ from torchrl.data import Binary, Unbounded
 
 from estimators import keys
 from estimators.base import Estimator
-from estimators.implied_covariance import (
-    UNKNOWN,
-    assemble_covariance,
-    gaussian_log_likelihood,
-    implied_covariance,
-    is_positive_definite,
-)
+from estimators.implied_covariance import UNKNOWN, assemble_covariance, implied_covariance, log_likelihood_from_cholesky
 from estimators.kalman import initial_estimate
 from estimators.motion import ConstantAcceleration, MotionModel
 from estimators.validation import check_step_inputs
@@ -272,7 +266,7 @@ class KalmanNet(Estimator):
         out.update(self._covariance_outputs(out.pop("gains"), out.pop("residuals"), R, updates, is_init, init_cov))
         return {k: v.reshape(torch.Size([*batch, *v.shape[1:]])) for k, v in out.items()}
 
-    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None) -> TensorDictBase:
+    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None, covariances: bool = True) -> TensorDictBase:
         """The fast path of :func:`~estimators.rollout.rollout`: same result, less per-step work.
 
         Everything that does not depend on the recurrence (initial estimates, ``F(dt)``,
@@ -285,6 +279,10 @@ class KalmanNet(Estimator):
             state: optional ``[*B]`` state_keys to continue from (truncated
                 backpropagation through time: pass the previous window's last step,
                 detached); without it the first step must start every track.
+            covariances: compute the implied covariances, NIS inputs and flags (the
+                schema's full output). Training on a state loss does not need them: False
+                leaves out the covariance, log-likelihood and validity keys (about a third
+                of the inference time at batch 256) and keeps states, residuals and gains.
 
         Returns:
             ``[*B, T]`` tensordict with ``out_keys``, equal to ``rollout(self, sequence)``.
@@ -311,16 +309,25 @@ class KalmanNet(Estimator):
         # One host sync up front, so that the loop can skip work no track needs.
         any_restart = is_init.any(0).tolist()
         all_update = updates.all(0).tolist()
+        # Time-major copies, so that every step's slice is contiguous (a strided [N, 6, 6]
+        # slice would be copied again inside every bmm).
+        z_t, updates_t, transition_t, is_init_t, init_state_t = (
+            v.transpose(0, 1).contiguous() for v in (z, updates, transition, is_init, init_state)
+        )
         per_step = []
         for t in range(steps):
             out = self._recurrence(
-                z[:, t], updates[:, t], transition[:, t], is_init[:, t], init_state[:, t], carry,
+                z_t[t], updates_t[t], transition_t[t], is_init_t[t], init_state_t[t], carry,
                 any_restart=any_restart[t], all_update=all_update[t],
             )
             carry = {k: out[k] for k in self.state_keys}
             per_step.append(out)
         stacked = {k: torch.stack([o[k] for o in per_step], 1) for k in per_step[0]}
-        stacked.update(self._covariance_outputs(stacked.pop("gains"), stacked.pop("residuals"), R, updates, is_init, init_cov))
+        gains, residuals = stacked.pop("gains"), stacked.pop("residuals")
+        if covariances:
+            stacked.update(self._covariance_outputs(gains, residuals, R, updates, is_init, init_cov))
+        else:
+            stacked.update({keys.KALMANNET_GAIN: gains, keys.INNOVATION_RESIDUAL: residuals})
         shape = (*batch, steps)
         return TensorDict({k: v.reshape(*shape, *v.shape[2:]) for k, v in stacked.items()}, batch_size=shape, device=sequence.device)
 
@@ -418,31 +425,45 @@ class KalmanNet(Estimator):
         # Where no update happened S is a placeholder I (as the Kalman filter pads); the
         # innovation mask says so.
         innovation_cov = torch.where(updates[..., None, None], implied.innovation_covariance, eye)
-        log_likelihood, innovation_valid = gaussian_log_likelihood(residuals, innovation_cov)
-        log_likelihood = torch.where(updates, log_likelihood, torch.zeros_like(log_likelihood))
-        innovation_valid = innovation_valid & implied.innovation_valid & updates
+        innovation_valid = implied.innovation_valid & updates
+        log_likelihood = log_likelihood_from_cholesky(residuals, implied.innovation_cholesky, implied.innovation_valid)
+        log_likelihood = torch.where(updates, log_likelihood, 0.0)
 
         any_update = updates.any(-1)
-        index = torch.arange(n_points, device=updates.device)
-        first = torch.where(updates, index, n_points).amin(-1).clamp_max(n_points - 1)
-        last = torch.where(updates, index, -1).amax(-1).clamp_min(0)
+        if n_points == 1:
+            def pick(value, which):
+                return value[..., 0, :, :] if value.ndim > updates.ndim else value[..., 0]
+            first = last = None
+        else:
+            index = torch.arange(n_points, device=updates.device)
+            first = torch.where(updates, index, n_points).amin(-1).clamp_max(n_points - 1)
+            last = torch.where(updates, index, -1).amax(-1).clamp_min(0)
 
-        def pick(value, which):  # value [*L, P, ...] at the update ``which`` [*L]
-            lead = which.ndim
-            index = which.reshape(*which.shape, *([1] * (value.ndim - lead)))
-            return torch.take_along_dim(value, index, dim=lead).squeeze(lead)
+            def pick(value, which):  # value [*L, P, ...] at the update ``which`` [*L]
+                lead = which.ndim
+                index = which.reshape(*which.shape, *([1] * (value.ndim - lead)))
+                return torch.take_along_dim(value, index, dim=lead).squeeze(lead)
 
-        prior_cov, known = assemble_covariance(pick(implied.prior_observed, first), pick(implied.prior_cross, first))
-        posterior_cov, _ = assemble_covariance(pick(implied.posterior_observed, last), pick(implied.posterior_cross, last))
-        # A restart's state is its first point: its observed block is that point's R, and
-        # its error is independent of the (unknown) acceleration.
-        start_cov, _ = assemble_covariance(init_cov[..., :N, :N], torch.zeros_like(init_cov[..., N:, :N]))
-        nothing = torch.full_like(start_cov, UNKNOWN)
+        # Select on the 4x4 and 2x4 blocks, then assemble once. A restart's state is its
+        # first point: its observed block is that point's R, its error independent of the
+        # (unknown) acceleration. A missed detection knows nothing (NaN).
         restart, has_update = is_init[..., None, None], any_update[..., None, None]
-        prior_cov = torch.where(restart, start_cov, torch.where(has_update, prior_cov, nothing))
-        posterior_cov = torch.where(has_update, posterior_cov, torch.where(restart, start_cov, nothing))
+        start_observed, start_cross = init_cov[..., :N, :N], torch.zeros_like(init_cov[..., N:, :N])
+
+        def block(first_choice, first_value, second_choice, second_value):
+            return torch.where(first_choice, first_value, torch.where(second_choice, second_value, UNKNOWN))
+
+        prior_cov, known = assemble_covariance(
+            block(restart, start_observed, has_update, pick(implied.prior_observed, first)),
+            block(restart, start_cross, has_update, pick(implied.prior_cross, first)),
+        )
+        posterior_cov, _ = assemble_covariance(
+            block(has_update, pick(implied.posterior_observed, last), restart, start_observed),
+            block(has_update, pick(implied.posterior_cross, last), restart, start_cross),
+        )
         posterior_known = known & (has_update | restart)
-        covariance_valid = torch.where(any_update, pick(implied.posterior_valid, last), is_init & is_positive_definite(init_cov[..., :N, :N]))
+        # A restart's R₀ is positive definite: the inputs were validated (or are trusted).
+        covariance_valid = torch.where(any_update, pick(implied.posterior_valid, last), is_init)
         return {
             keys.PRIOR_COVARIANCE: prior_cov,
             keys.POSTERIOR_COVARIANCE: posterior_cov,

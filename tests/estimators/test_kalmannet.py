@@ -277,6 +277,10 @@ def test_run_sequence_equals_rollout_and_step_by_step():
     # Truncated windows carry the state exactly: the same filtering as one run.
     windows = [out for _, out in truncated_windows(knet, seq, window=5)]
     assert_same(torch.cat(windows, 1), reference, atol=1e-6)
+    # Without covariances (training): the same states, residuals and gains.
+    lean = knet.run_sequence(seq, covariances=False)
+    assert keys.POSTERIOR_COVARIANCE not in lean.keys(True)
+    assert_same(lean, reference, [keys.POSTERIOR_STATE, keys.INNOVATION_RESIDUAL, keys.KALMANNET_GAIN, *HIDDEN], atol=1e-6)
 
 
 @pytest.mark.parametrize("batch_shape", [(), (5,), (2, 3)], ids=["scalar", "flat", "nested"])
@@ -401,7 +405,7 @@ def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread):
     optimiser = torch.optim.Adam(knet.parameters(), lr=1e-3)
     for iteration in range(100):
         batch = _with_known_noise(random_sequence(batch=32, seed=iteration, **data), seed=20_000 + iteration)
-        out = knet.run_sequence(batch)
+        out = knet.run_sequence(batch, covariances=False)
         loss = distance_weighted_position_mse(out[keys.POSTERIOR_STATE], batch[keys.TARGET_STATE], batch[keys.TARGET_RANGE])
         assert guarded_step(loss, optimiser, knet.parameters(), max_norm=1.0).stepped
     with torch.no_grad():
