@@ -162,6 +162,10 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
                 with torch.inference_mode():
                     knet.run_sequence(seq)
 
+            def infer_states():  # what the covariance outputs cost: states and gains only
+                with torch.inference_mode():
+                    knet.run_sequence(seq, covariances=False)
+
             if points == 1 and reference_style:
                 ref_model = ReferenceStyleKalmanNet(knet.gain_network, knet.motion.transition(torch.tensor(0.1)))
                 y = seq[keys.MEASUREMENT_Z][:, :, 0]
@@ -179,21 +183,22 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
 
                 reference_fns = {"train": ref_train, "infer": ref_infer}
 
-            for mode, fn in (("train", train), ("infer", infer)):
+            for mode, fn in (("train", train), ("infer", infer), ("infer_states", infer_states)):
                 seconds = timed(fn, min_seconds, 3)
                 flops = (3 if mode == "train" else 1) * per_update * batch * steps * points
+                reference_mode = "infer" if mode == "infer_states" else mode
                 row = {
                     "mode": mode, "batch": batch, "points": points, "steps": steps,
                     "seconds_per_batch": seconds, "sequences_per_s": batch / seconds,
                     "updates_per_s": batch * steps * points / seconds, "gflops": flops / seconds / 1e9,
                 }
-                reference = REFERENCE.get((mode, batch))
+                reference = REFERENCE.get((reference_mode, batch))
                 if reference is not None:
                     row["reference_sequences_per_s"] = reference
                     row["ratio_vs_reference"] = row["sequences_per_s"] / reference
-                    row["target_ratio"] = TARGET_RATIO[(mode, batch)]
+                    row["target_ratio"] = TARGET_RATIO[(reference_mode, batch)]
                 if points == 1 and reference_style:
-                    row["reference_style_same_run_sequences_per_s"] = batch / timed(reference_fns[mode], min_seconds, 3)
+                    row["reference_style_same_run_sequences_per_s"] = batch / timed(reference_fns[reference_mode], min_seconds, 3)
                     row["ratio_vs_reference_style_same_run"] = row["sequences_per_s"] / row["reference_style_same_run_sequences_per_s"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -220,7 +225,7 @@ def main(argv=None) -> dict:
     }
     print("\nmatmul 2048³: %.0f GFLOP/s; FC2-shaped product b32/b256: %.0f/%.0f GFLOP/s" % (
         peak["matmul_2048_gflops"], peak["fc2_shaped_b32_gflops"], peak["fc2_shaped_b256_gflops"]))
-    print("mode   batch  P  seq/s  quoted-ref  ratio (target)  ref-style-same-run  ratio  GFLOP/s  %peak")
+    print("mode          batch  P  seq/s  quoted-ref  ratio (target)  ref-style-same-run  ratio  GFLOP/s  %peak")
     for r in rows:
         ref = r.get("reference_sequences_per_s")
         # The quoted reference numbers are one point per step; with P points a step is P updates.
@@ -228,7 +233,7 @@ def main(argv=None) -> dict:
         same = r.get("reference_style_same_run_sequences_per_s")
         same_txt = f"{same:10.0f}          {r['ratio_vs_reference_style_same_run']:4.2f}x" if same else "         -              -"
         pct = 100 * r["gflops"] / peak["matmul_2048_gflops"]
-        print(f"{r['mode']:5s} {r['batch']:6d} {r['points']:2d} {r['sequences_per_s']:6.0f}  {ref or 0:9.0f}  {ratio}  {same_txt}  {r['gflops']:6.1f}  {pct:4.0f}%")
+        print(f"{r['mode']:12s} {r['batch']:6d} {r['points']:2d} {r['sequences_per_s']:6.0f}  {ref or 0:9.0f}  {ratio}  {same_txt}  {r['gflops']:6.1f}  {pct:4.0f}%")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
