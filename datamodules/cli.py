@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="keep the Doppler std even when a cluster's fit residuals are larger")
     conv.add_argument("--yaw-rate-std", type=float, default=0.1,
                       help="rad/s: target yaw-rate prior for the velocity covariance's rotation term")
+    conv.add_argument("--extent-std", type=float, default=1.0,
+                      help="m: a detection's offset from the object's centre, added to the position variance")
     conv.add_argument("--sequence", action="append", dest="sequences", help="convert only this sequence (repeatable)")
     conv.add_argument("--ground-truth", dest="ground_truth_dir", help="folder of <sequence>.parquet ground truth")
     noise = RadarNoise()
@@ -67,7 +69,7 @@ def main(argv: list[str]) -> int:
             args.src, args.dst, window=args.window, workers=args.workers, frame=args.frame, tail=args.tail,
             min_tail=args.min_tail, noise=RadarNoise(**overrides) if overrides else None,
             velocity_covariance=args.velocity_covariance, inflate_with_residuals=not args.no_residual_inflation,
-            yaw_rate_std=args.yaw_rate_std,
+            yaw_rate_std=args.yaw_rate_std, extent_std=args.extent_std,
             sequences=args.sequences, ground_truth_dir=args.ground_truth_dir,
         )
         elapsed = time.perf_counter() - start

@@ -69,6 +69,10 @@ class ConvertOptions:
     # sensor -> object centre), so the fitted velocity errs by omega * range across the
     # line of sight. That error enters the tangential variance as (yaw_rate_std * range)^2.
     yaw_rate_std: float = 0.1
+    # Detections lie on the object's visible contour, not at its centre (the target), up
+    # to half a length or width away; the sensor noise does not describe that offset. Its
+    # std (m) is added, isotropically, to every point's position variance. 0 disables it.
+    extent_std: float = 1.0
 
     def validate(self):
         if self.window < 1:
@@ -81,6 +85,8 @@ class ConvertOptions:
             raise ValueError(f"velocity_covariance must be 'per_point' or 'shared', got {self.velocity_covariance!r}")
         if self.yaw_rate_std < 0:
             raise ValueError(f"yaw_rate_std must be >= 0, got {self.yaw_rate_std}")
+        if self.extent_std < 0:
+            raise ValueError(f"extent_std must be >= 0, got {self.extent_std}")
         if not 1 <= self.min_tail <= self.window:
             raise ValueError(f"min_tail must be within 1..window, got {self.min_tail}")
 
@@ -202,7 +208,7 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     # Selection, velocity, covariances.
     if n_clusters:
         fit = doppler_velocity(angle, vr, starts, counts, noise.doppler_std, noise.unobserved_velocity_std,
-                               options.inflate_with_residuals)
+                               options.inflate_with_residuals, noise.observable_velocity_std)
         offsets, n_raw = select_points(counts)
     else:
         fit = None
@@ -226,6 +232,8 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     R[:, :, 1, 0] = R[:, :, 0, 1]
     n_points = n_raw + has_mean
     point_mask = np.arange(MAX_POINTS)[None, :] < n_points[:, None]
+    R[:, :, 0, 0] += np.where(point_mask, options.extent_std**2, 0.0)
+    R[:, :, 1, 1] += np.where(point_mask, options.extent_std**2, 0.0)
     if n_clusters:
         mean_c = np.add.reduceat(np.cos(angle), starts)
         mean_s = np.add.reduceat(np.sin(angle), starts)
@@ -389,7 +397,7 @@ def _noise_for(dataset: RadarScenes, options: ConvertOptions, noise_given: bool)
 
 def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = "sequence", tail: str = "drop",
                     min_tail: int = 10, noise: RadarNoise | None = None, velocity_covariance: str = "per_point",
-                    inflate_with_residuals: bool = True, yaw_rate_std: float = 0.1, sequences=None,
+                    inflate_with_residuals: bool = True, yaw_rate_std: float = 0.1, extent_std: float = 1.0, sequences=None,
                     ground_truth_dir=None) -> dict:
     """Convert a RadarScenes-layout dataset to Parquet windows; returns the manifest.
 
@@ -409,6 +417,8 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
         velocity_covariance: ``per_point`` or ``shared`` (see :class:`ConvertOptions`).
         yaw_rate_std: prior std of a target's yaw rate (rad/s) for the rotation term of
             the velocity covariance (see :class:`ConvertOptions`); 0 disables it.
+        extent_std: std (m) of a detection's offset from the object's centre, added to
+            every point's position variance (see :class:`ConvertOptions`); 0 disables it.
         sequences: restrict to these sequence names (default all).
 
     Example:
@@ -417,7 +427,7 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
     dataset = RadarScenes(src, ground_truth_dir=ground_truth_dir)
     options = ConvertOptions(window=window, frame=frame, tail=tail, min_tail=min_tail, noise=noise or RadarNoise(),
                              inflate_with_residuals=inflate_with_residuals, velocity_covariance=velocity_covariance,
-                             yaw_rate_std=yaw_rate_std)
+                             yaw_rate_std=yaw_rate_std, extent_std=extent_std)
     options.validate()
     options, noise_source = _noise_for(dataset, options, noise is not None)
     dst = Path(dst)

@@ -138,6 +138,9 @@ class RadarNoise:
     fov_half: float = math.radians(65.0)
     max_range: float = 100.0
     unobserved_velocity_std: float = 30.0
+    # A velocity direction is used only where its least-squares std is below this (m/s);
+    # see datamodules.selection.doppler_velocity.
+    observable_velocity_std: float = 5.0
 
     def azimuth_std(self, azimuth_sc):
         """Azimuth standard deviation (rad) at sensor azimuth ``azimuth_sc`` (rad)."""

@@ -75,7 +75,7 @@ class VelocityFit:
 
 
 def doppler_velocity(angle, vr, starts, counts, doppler_std: float, unobserved_std: float,
-                     inflate_with_residuals: bool = True) -> VelocityFit:
+                     inflate_with_residuals: bool = True, observable_std: float | None = None) -> VelocityFit:
     """Least-squares Cartesian velocity of every cluster from its Doppler values.
 
     Args:
@@ -85,6 +85,12 @@ def doppler_velocity(angle, vr, starts, counts, doppler_std: float, unobserved_s
         doppler_std: Doppler noise standard deviation (m/s).
         unobserved_std: std assigned to an unobservable velocity direction (m/s).
         inflate_with_residuals: use the residual RMS as noise when it is larger.
+        observable_std: a direction whose least-squares std would exceed this (m/s) is
+            treated as unobserved: the minimum-norm solution leaves it out and it gets
+            ``unobserved_std``. A narrow cluster's tangential estimate amplifies errors the
+            Doppler noise does not describe (micro-Doppler at the wheels, the body's
+            rotation) by 1/sqrt(λ_minor), so trusting it up to ``unobserved_std`` gives
+            wild, over-confident velocities. Default: ``unobserved_std``.
 
     Example:
         >>> phi = np.array([0.0, np.pi / 2])
@@ -109,7 +115,7 @@ def doppler_velocity(angle, vr, starts, counts, doppler_std: float, unobserved_s
     var_noise = np.full(len(starts), doppler_std**2)
 
     def solve(var_noise):
-        cut = var_noise / unobserved_std**2
+        cut = var_noise / (unobserved_std if observable_std is None else observable_std) ** 2
         obs1, obs2 = lam_major > cut, lam_minor > cut
         p1 = np.where(obs1, (e1[:, 0] * g_c + e1[:, 1] * g_s) / np.where(obs1, lam_major, 1.0), 0.0)
         p2 = np.where(obs2, (e2[:, 0] * g_c + e2[:, 1] * g_s) / np.where(obs2, lam_minor, 1.0), 0.0)

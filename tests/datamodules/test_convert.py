@@ -214,3 +214,18 @@ def test_nan_rows_are_counted_in_the_manifest(smoke_root, tmp_path):
     manifest = convert_dataset(root, tmp_path / "c", window=20, sequences=["sequence_3"])
     assert manifest["points"]["dropped"]["nan"] == 11
     assert manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
+
+
+def test_position_covariance_includes_the_extent(smoke_root, tmp_path):
+    arrays = {}
+    for extent in (0.0, 1.5):
+        dst = tmp_path / f"extent{extent}"
+        convert_dataset(smoke_root, dst, window=20, extent_std=extent, sequences=["sequence_eight"])
+        arrays[extent] = as_arrays(read_split(dst, "eight"))
+    real = arrays[0.0]["point_mask"]
+    added = arrays[1.5]["R"] - arrays[0.0]["R"]
+    np.testing.assert_allclose(added[..., 0, 0][real], 1.5**2, rtol=1e-5)
+    np.testing.assert_allclose(added[..., 1, 1][real], 1.5**2, rtol=1e-5)
+    added[..., 0, 0] = added[..., 1, 1] = 0.0
+    assert np.abs(added[real]).max() == 0  # nothing else changes
+    assert np.abs(added[~real]).max() == 0  # padding keeps R = I

@@ -106,3 +106,20 @@ def test_residual_inflation_raises_the_noise_of_a_cluster_that_fits_badly():
     ratio = inflated.covariance[0, 0, 0] / plain.covariance[0, 0, 0]
     np.testing.assert_allclose(ratio, plain.residual_rms[0] ** 2 / 0.1**2, rtol=1e-9)
     assert ratio > 50
+
+
+def test_narrow_cluster_does_not_trust_an_amplified_tangential_velocity():
+    # Three detections 0.5 degrees apart: the tangential direction's least-squares std is
+    # ~80x the Doppler noise (8 m/s), so a 1 m/s micro-Doppler error throws it by ~60 m/s.
+    angles = 0.3 + np.radians([-0.5, 0.0, 0.5])
+    truth = np.array([8.0, 3.0])
+    vr = np.cos(angles) * truth[0] + np.sin(angles) * truth[1] + np.array([1.0, 0.0, 0.0])
+    args = (angles, vr, np.array([0]), np.array([3]), 0.1, 30.0)
+    trusting = doppler_velocity(*args, inflate_with_residuals=False)
+    assert trusting.rank[0] == 2 and np.linalg.norm(trusting.velocity[0] - truth) > 30  # the wild answer
+    fit = doppler_velocity(*args, inflate_with_residuals=False, observable_std=5.0)
+    assert fit.rank[0] == 1  # tangential left out: the minimum-norm, radial-only answer
+    radial = np.array([np.cos(0.3), np.sin(0.3)])
+    tangential = np.array([-np.sin(0.3), np.cos(0.3)])
+    assert abs((fit.velocity[0] - truth) @ radial) < 0.5
+    np.testing.assert_allclose(tangential @ fit.covariance[0] @ tangential, 30.0**2, rtol=1e-6)
