@@ -9,6 +9,7 @@ the filter state travels in the tensordict, so one instance serves any number of
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -17,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data import Composite
 
-from estimators import keys
+from estimators import keys, linalg
 from estimators.validation import check_step_inputs
 
 
@@ -32,6 +33,9 @@ class Estimator(TensorDictModuleBase):
             prior (P0 = 1e4·I) meeting precise measurements (R ~ 1e-6) reaches for a step;
             the recomputed posterior is well conditioned again. Costs one 6x6 Cholesky per
             step when nothing fails.
+        compile: run :meth:`step` through ``torch.compile`` (fuses the unrolled small-matrix
+            algebra into one loop over the tracks; the first call of each shape compiles, which
+            takes seconds). Falls back to eager, with a warning, where compilation fails.
 
     Subclasses set ``state_keys`` (the outputs the next step reads back) and
     ``extra_out_keys`` (their own outputs beyond the shared ones), and implement
@@ -41,10 +45,12 @@ class Estimator(TensorDictModuleBase):
     state_keys: tuple = ()
     extra_out_keys: tuple = ()
 
-    def __init__(self, validate: bool = True, float64_fallback: bool = True) -> None:
+    def __init__(self, validate: bool = True, float64_fallback: bool = True, compile: bool = False) -> None:
         super().__init__()
         self.validate = validate
         self.float64_fallback = float64_fallback
+        self.compile = compile
+        self._compiled_step = None
         self.in_keys = [*keys.STEP_INPUT_KEYS, *self.state_keys]
         out = [*keys.COMMON_OUTPUT_KEYS]
         out += [k for k in (*self.extra_out_keys, *self.state_keys) if k not in out]
@@ -89,6 +95,20 @@ class Estimator(TensorDictModuleBase):
         """The spec of one step's outputs for ``batch_shape`` tracks and ``n_points`` points."""
         return keys.output_spec(batch_shape, n_points, dtype, device, self.state_spec(batch_shape, dtype, device))
 
+    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None) -> TensorDictBase:
+        """Steps over the last batch dim of ``sequence``, carrying ``state_keys``; see
+        :func:`~estimators.rollout.rollout`. Subclasses may override it with a faster path
+        that gives the same result."""
+        outputs, carried = [], state
+        for t in range(sequence.batch_size[-1]):
+            step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, strict=False)
+            if carried is not None:
+                step.update(carried)
+            out = self(step)
+            carried = out.select(*self.state_keys)
+            outputs.append(out.select(*self.out_keys))
+        return torch.stack(outputs, dim=sequence.batch_dims - 1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state_keys = self.state_keys
         if self.validate:
@@ -101,16 +121,28 @@ class Estimator(TensorDictModuleBase):
             tensordict.get(keys.DT),
             tensordict.get(keys.IS_INIT)[..., 0],
         )
-        outputs = self.step(*inputs, state)
+        outputs = self._run_step(inputs, state)
         if self.float64_fallback and inputs[0].dtype != torch.float64:
             outputs = self._recompute_unfactorable(inputs, state, outputs)
         for key, value in outputs.items():
             tensordict.set(key, value)
         return tensordict
 
+    def _run_step(self, inputs: tuple, state: dict) -> dict:
+        if not self.compile:
+            return self.step(*inputs, state)
+        if self._compiled_step is None:
+            self._compiled_step = torch.compile(self.step, dynamic=False)
+        try:
+            return self._compiled_step(*inputs, state)
+        except Exception as err:  # a missing compiler or an unsupported op: stay correct, warn once
+            warnings.warn(f"{type(self).__name__}: torch.compile failed ({type(err).__name__}: {err}); running eager")
+            self.compile = False
+            return self.step(*inputs, state)
+
     def _recompute_unfactorable(self, inputs: tuple, state: dict, outputs: dict) -> dict:
         """Redo, in float64, the step of the tracks whose posterior is not factorable."""
-        bad = torch.linalg.cholesky_ex(outputs[keys.POSTERIOR_COVARIANCE]).info != 0
+        bad = ~linalg.is_positive_definite(outputs[keys.POSTERIOR_COVARIANCE])
         if not bad.any():
             return outputs
 

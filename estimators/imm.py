@@ -14,8 +14,9 @@ from torch import Tensor, nn
 from torchrl.data import Unbounded
 
 from estimators import keys
+from estimators import linalg as la
 from estimators.base import Estimator
-from estimators.kalman import initial_estimate, predict, symmetrise, update
+from estimators.kalman import initial_estimate, predict_entries, update_entries
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 
 # Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
@@ -75,7 +76,7 @@ class IMM(Estimator):
             softmax of logits keeps it a Markov matrix).
         initial_acceleration_std: prior acceleration std at a track's start (m/s²).
         validate: check each step's inputs.
-        float64_fallback: see :class:`~estimators.base.Estimator`.
+        float64_fallback, compile: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> from estimators import IMM, rollout
@@ -97,8 +98,9 @@ class IMM(Estimator):
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
         float64_fallback: bool = True,
+        compile: bool = False,
     ) -> None:
-        super().__init__(validate=validate, float64_fallback=float64_fallback)
+        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile)
         self.models = nn.ModuleList(models if models is not None else default_models())
         r = len(self.models)
         if r == 0:
@@ -128,38 +130,45 @@ class IMM(Estimator):
             keys.IMM_COVARIANCE: Unbounded(shape=(*b, r, 6, 6), dtype=dtype, device=device),
         }
 
-    def _mix_and_predict(self, probabilities: Tensor, states: Tensor, covariances: Tensor, dt: Tensor):
-        """Mixing (interaction) then model-matched prediction; returns c̄, x⁻_j, P⁻_j."""
-        transition = self.transition_matrix.to(states.dtype)
+    def _mix_and_predict(self, probabilities: Tensor, states: la.Vector, covariances: la.Matrix, dt: Tensor):
+        """Mixing (interaction), then model-matched prediction; entries over ``[*B, r]``.
+
+        Returns c̄ ``[*B, r]`` and the predicted states and covariances (entries ``[*B, r]``).
+        """
+        transition = self.transition_matrix.to(probabilities.dtype)
         predicted = probabilities @ transition  # c̄_j = Σ_i μ_i p_ij
-        tiny = torch.finfo(states.dtype).tiny
+        tiny = torch.finfo(probabilities.dtype).tiny
         mixing = transition * probabilities[..., :, None] / predicted.clamp_min(tiny)[..., None, :]  # μ_{i|j}
-        mixed_states = torch.einsum("...ij,...id->...jd", mixing, states)
-        spread = states[..., None, :, :] - mixed_states[..., :, None, :]  # x_i - x0_j at [j, i]
-        mixed_covariances = torch.einsum("...ij,...ide->...jde", mixing, covariances) + torch.einsum(
-            "...ij,...jid,...jie->...jde", mixing, spread, spread
-        )
-        transitions, noises = zip(*(model(dt) for model in self.models))
-        pred_states, pred_covs = predict(mixed_states, mixed_covariances, torch.stack(transitions, -3), torch.stack(noises, -3))
-        return predicted, pred_states, pred_covs
+        mixed_states, mixed_covs = combine(mixing, states, covariances, model_dim=-2)
+        per_model = [
+            predict_entries([x[..., j] for x in mixed_states], [[p[..., j] for p in row] for row in mixed_covs],
+                    model.transition_entries(dt), model.process_noise_entries(dt))
+            for j, model in enumerate(self.models)
+        ]
+
+        def over_models(entries) -> Tensor:  # r entries [*B] (or constants) -> one [*B, r]
+            return la.pack(entries, like=dt)
+
+        states = [over_models([x[d] for x, _ in per_model]) for d in range(6)]
+        covs = [[over_models([P[d][e] for _, P in per_model]) for e in range(6)] for d in range(6)]
+        return predicted, states, covs
 
     def step(self, z, R, mask, dt, is_init, state):
         r = len(self.models)
         dtype = z.dtype
         init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
         init_probs = self.initial_probabilities.to(dtype).expand(*z.shape[:-2], r)
-        init_states = init_state[..., None, :].expand(*init_state.shape[:-1], r, 6)
-        init_covs = init_cov[..., None, :, :].expand(*init_cov.shape[:-2], r, 6, 6)
+        # Every model starts from the same estimate: entries [*B, 1] broadcast over the models.
+        states = [x[..., None] for x in la.unpack_vector(init_state)]
+        covs = [[p[..., None] for p in row] for row in la.unpack(init_cov)]
+        c_bar = init_probs
         if keys.IMM_PROBABILITIES in state:
-            safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
-            c_bar, pred_states, pred_covs = self._mix_and_predict(
-                state[keys.IMM_PROBABILITIES], state[keys.IMM_STATE], state[keys.IMM_COVARIANCE], safe_dt
-            )
-            c_bar = torch.where(is_init[..., None], init_probs, c_bar)
-            states = torch.where(is_init[..., None, None], init_states, pred_states)
-            covs = torch.where(is_init[..., None, None, None], init_covs, pred_covs)
-        else:
-            c_bar, states, covs = init_probs, init_states, init_covs
+            safe_dt = torch.where(is_init, 1.0, dt)
+            pred_c_bar, pred_states, pred_covs = self._mix_and_predict(
+                state[keys.IMM_PROBABILITIES], la.unpack_vector(state[keys.IMM_STATE]), la.unpack(state[keys.IMM_COVARIANCE]), safe_dt)
+            starts = is_init[..., None]
+            c_bar = torch.where(starts, init_probs, pred_c_bar)
+            states, covs = la.where(starts, states, pred_states), la.where(starts, covs, pred_covs)
         prior_state, prior_cov = combine(c_bar, states, covs)
 
         updates = mask & ~(used & is_init[..., None])
@@ -167,23 +176,24 @@ class IMM(Estimator):
         residuals, innovation_covs, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
             valid = updates[..., point]
-            z_point = z[..., point, :]
-            out = update(states, covs, z_point[..., None, :], R[..., point, None, :, :], valid[..., None])
+            z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
+            R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
+            out = update_entries(states, covs, z_point, R_point, valid[..., None])
             # The mixture's predictive moments for this point, for NIS and its likelihood.
-            weights = log_weights.exp()
-            predicted_z, innovation_cov = combine(weights, states[..., :4], out["innovation_covariance"])
-            residuals.append(torch.where(valid[..., None], z_point - predicted_z, torch.zeros_like(z_point)))
-            innovation_covs.append(innovation_cov)
+            predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
+            residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
+            innovation_covs.append(la.pack(innovation_cov, like=dt))
             joint = log_weights + out["log_likelihood"]
-            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), torch.zeros_like(joint[..., 0])))
+            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
             log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
             states, covs = out["state"], out["covariance"]
         probabilities = log_weights.exp()
         posterior_state, posterior_cov = combine(probabilities, states, covs)
+        posterior_cov = la.pack(posterior_cov, like=dt)
         return {
-            keys.PRIOR_STATE: prior_state,
-            keys.PRIOR_COVARIANCE: prior_cov,
-            keys.POSTERIOR_STATE: posterior_state,
+            keys.PRIOR_STATE: la.pack(prior_state, like=dt),
+            keys.PRIOR_COVARIANCE: la.pack(prior_cov, like=dt),
+            keys.POSTERIOR_STATE: la.pack(posterior_state, like=dt),
             keys.POSTERIOR_COVARIANCE: posterior_cov,
             keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
             keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
@@ -192,17 +202,31 @@ class IMM(Estimator):
             keys.INNOVATION_MASK: updates,
             keys.IMM_PRIOR_PROBABILITIES: c_bar,
             keys.IMM_PROBABILITIES: probabilities,
-            keys.IMM_STATE: states,
-            keys.IMM_COVARIANCE: covs,
+            keys.IMM_STATE: la.pack(states, like=probabilities),
+            keys.IMM_COVARIANCE: la.pack(covs, like=probabilities),
         }
 
 
-def combine(weights: Tensor, means: Tensor, covariances: Tensor) -> tuple[Tensor, Tensor]:
-    """Moment-match a Gaussian mixture: ``Σ w_j x_j`` and ``Σ w_j (P_j + (x_j-x)(x_j-x)ᵀ)``.
+def combine(weights: Tensor, means: la.Vector, covariances: la.Matrix, model_dim: int = -1):
+    """Moment-match a Gaussian mixture over the model axis of the entries.
 
-    ``weights [*B, r]``, ``means [*B, r, d]``, ``covariances [*B, r, d, d]``.
+    With ``model_dim=-1``: ``weights [*B, r]`` give ``Σ_j w_j x_j`` and
+    ``Σ_j w_j (P_j + (x_j-x)(x_j-x)ᵀ)`` (entries ``[*B]``). With ``model_dim=-2`` the
+    weights are the IMM's mixing probabilities ``[*B, r_i, r_j]`` and the result keeps the
+    target axis j (entries ``[*B, r_j]``).
     """
-    mean = torch.einsum("...j,...jd->...d", weights, means)
-    spread = means - mean[..., None, :]
-    covariance = torch.einsum("...j,...jde->...de", weights, covariances + spread[..., :, None] * spread[..., None, :])
-    return mean, symmetrise(covariance)
+    if model_dim == -1:
+        mean = [(weights * m).sum(-1) for m in means]
+        spread = [m - mu[..., None] for m, mu in zip(means, mean)]
+        reduce = lambda t: (weights * t).sum(-1)
+    else:
+        mean = [(weights * m[..., :, None]).sum(-2) for m in means]
+        spread = [m[..., :, None] - mu[..., None, :] for m, mu in zip(means, mean)]
+        reduce = lambda t: (weights * t).sum(-2)
+    n = len(means)
+    cov: la.Matrix = [[0.0] * n for _ in range(n)]
+    for d in range(n):
+        for e in range(d, n):
+            p = covariances[d][e] if model_dim == -1 else covariances[d][e][..., :, None]
+            cov[d][e] = cov[e][d] = reduce(p + spread[d] * spread[e])
+    return mean, cov

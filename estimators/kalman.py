@@ -1,8 +1,9 @@
-"""The Kalman filter: functional predict/update on plain tensors, and the schema module.
+"""The Kalman filter: functional predict/update on batched entries, and the schema module.
 
-``H = [I₄ 0]`` is a selection, so ``HPHᵀ`` and ``PHᵀ`` are slices of ``P`` and the Joseph
-form ``(I-KH)P(I-KH)ᵀ + KRKᵀ`` is computed with 6x4 products instead of 6x6 ones. Every
-function is batched over any leading dims and differentiable.
+The hot path works on :mod:`estimators.linalg` entries (a 6x6 matrix is 36 tensors of
+shape ``[*B]``), so ``H = [I₄ 0]`` being a selection, the zeros of ``F`` and ``Q`` and the
+symmetry of every covariance cost nothing, and each operation is elementwise over the
+tracks. Every function is batched over any leading dims and differentiable.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import torch
 from torch import Tensor
 
 from estimators import keys
+from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.motion import ConstantAcceleration, MotionModel
 
@@ -24,46 +26,65 @@ def symmetrise(matrix: Tensor) -> Tensor:
     return 0.5 * (matrix + matrix.mT)
 
 
-def predict(state: Tensor, covariance: Tensor, transition: Tensor, process_noise: Tensor) -> tuple[Tensor, Tensor]:
-    """``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q`` (symmetrised)."""
-    state = (transition @ state.unsqueeze(-1)).squeeze(-1)
-    covariance = symmetrise(transition @ covariance @ transition.mT + process_noise)
-    return state, covariance
+def predict_entries(state: la.Vector, covariance: la.Matrix, transition: la.Matrix, process_noise: la.Matrix):
+    """``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q`` on entries (exactly symmetric)."""
+    return la.matvec(transition, state), la.madd(la.sandwich(transition, covariance), process_noise)
 
 
-def update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tensor) -> dict[str, Tensor]:
-    """One measurement update with one 4-D point per track, where ``valid``.
+def update_entries(state: la.Vector, covariance: la.Matrix, z: la.Vector, R: la.Matrix, valid: Tensor) -> dict:
+    """One measurement update with one 4-D point per track, where ``valid``; on entries.
 
     Args:
-        state: ``[*B, 6]``; covariance: ``[*B, 6, 6]``.
-        z: ``[*B, 4]``; R: ``[*B, 4, 4]`` symmetric positive definite where valid.
+        state: 6 entries; covariance: 6x6 entries (symmetric).
+        z: 4 entries; R: 4x4 entries, symmetric positive definite where valid.
         valid: ``[*B]`` bool; elsewhere state and covariance pass through unchanged.
 
     Returns:
-        dict with ``state``, ``covariance`` (Joseph form, symmetrised), ``residual`` ν,
-        ``innovation_covariance`` S and ``log_likelihood`` log N(ν; 0, S) (0 where not valid).
+        dict with ``state``, ``covariance`` (Joseph form ``(I-KH)P(I-KH)ᵀ + KRKᵀ``),
+        ``residual`` ν, ``innovation_covariance`` S (entries) and ``log_likelihood``
+        log N(ν; 0, S) as a tensor (0 where not valid).
     """
-    eye = torch.eye(N_OBS, dtype=R.dtype, device=R.device)
-    R = torch.where(valid[..., None, None], R, eye)  # keep the Cholesky finite at padding
-    innovation_covariance = symmetrise(covariance[..., :N_OBS, :N_OBS] + R)
-    cholesky = torch.linalg.cholesky_ex(innovation_covariance).L
-    cross = covariance[..., :, :N_OBS]  # P Hᵀ
-    gain = torch.cholesky_solve(cross.mT, cholesky).mT  # K = P Hᵀ S⁻¹, no inverse
-    residual = z - state[..., :N_OBS]
-    new_state = state + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-    # Joseph form with A = I - K H: A P = P - K P[:4, :], then (A P) Aᵀ = AP - AP[:, :4] Kᵀ.
-    a_cov = covariance - gain @ covariance[..., :N_OBS, :]
-    new_covariance = symmetrise(a_cov - a_cov[..., :, :N_OBS] @ gain.mT + gain @ R @ gain.mT)
-    whitened = torch.linalg.solve_triangular(cholesky, residual.unsqueeze(-1), upper=False).squeeze(-1)
-    log_det = 2 * torch.log(torch.diagonal(cholesky, dim1=-2, dim2=-1)).sum(-1)
-    log_likelihood = -0.5 * (whitened.square().sum(-1) + log_det + N_OBS * LOG_2PI)
-    keep = valid[..., None]
+    # Padding may hold any R: make it the identity so the Cholesky (and its gradient) stays finite.
+    R = [[torch.where(valid, R[i][j], float(i == j)) for j in range(N_OBS)] for i in range(N_OBS)]
+    innovation_covariance = [[la.add(covariance[i][j], R[i][j]) for j in range(N_OBS)] for i in range(N_OBS)]
+    cholesky = la.cholesky(innovation_covariance)
+    # K = P Hᵀ S⁻¹: row i of K solves S k = (P Hᵀ)ᵢ, since S is symmetric.
+    gain = [la.cholesky_solve(cholesky, covariance[i][:N_OBS]) for i in range(len(state))]
+    residual = [la.sub(z[i], state[i]) for i in range(N_OBS)]
+    new_state = [la.add(x, la.dot(k, residual)) for x, k in zip(state, gain)]
+    n = len(state)
+    identity_minus_kh = [[la.sub(float(i == j), gain[i][j]) if j < N_OBS else float(i == j) for j in range(n)] for i in range(n)]
+    new_covariance = la.madd(la.sandwich(identity_minus_kh, covariance), la.sandwich(gain, R))
+    whitened = la.solve_lower(cholesky, residual)
+    log_det = 2 * sum(torch.log(cholesky[i][i]) for i in range(N_OBS))
+    log_likelihood = -0.5 * (sum(w * w for w in whitened) + log_det + N_OBS * LOG_2PI)
+    zero = torch.zeros_like(log_likelihood)
     return {
-        "state": torch.where(keep, new_state, state),
-        "covariance": torch.where(keep[..., None], new_covariance, covariance),
-        "residual": torch.where(keep, residual, torch.zeros_like(residual)),
+        "state": la.where(valid, new_state, state),
+        "covariance": la.where(valid, new_covariance, covariance),
+        "residual": [torch.where(valid, r, zero) for r in residual],
         "innovation_covariance": innovation_covariance,
-        "log_likelihood": torch.where(valid, log_likelihood, torch.zeros_like(log_likelihood)),
+        "log_likelihood": torch.where(valid, log_likelihood, zero),
+    }
+
+
+def predict(state: Tensor, covariance: Tensor, transition: Tensor, process_noise: Tensor) -> tuple[Tensor, Tensor]:
+    """Dense :func:`predict_entries`: ``[*B, 6]``, ``[*B, 6, 6]`` in and out."""
+    x, P = predict_entries(la.unpack_vector(state), la.unpack(covariance), la.unpack(transition), la.unpack(process_noise))
+    return la.pack(x, like=state[..., 0]), la.pack(P, like=state[..., 0])
+
+
+def update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tensor) -> dict[str, Tensor]:
+    """Dense :func:`update_entries`: ``state [*B, 6]``, ``covariance [*B, 6, 6]``, ``z [*B, 4]``,
+    ``R [*B, 4, 4]``, ``valid [*B]``; returns tensors of the same layout."""
+    out = update_entries(la.unpack_vector(state), la.unpack(covariance), la.unpack_vector(z), la.unpack(R), valid)
+    like = state[..., 0]
+    return {
+        "state": la.pack(out["state"], like),
+        "covariance": la.pack(out["covariance"], like),
+        "residual": la.pack(out["residual"], like),
+        "innovation_covariance": la.pack(out["innovation_covariance"], like),
+        "log_likelihood": out["log_likelihood"],
     }
 
 
@@ -102,7 +123,7 @@ class KalmanFilter(Estimator):
         motion: the motion model (default: :class:`~estimators.motion.ConstantAcceleration`).
         initial_acceleration_std: prior std of the acceleration at a track's start (m/s²).
         validate: check each step's inputs.
-        float64_fallback: see :class:`~estimators.base.Estimator`.
+        float64_fallback, compile: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> import torch
@@ -127,8 +148,9 @@ class KalmanFilter(Estimator):
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
         float64_fallback: bool = True,
+        compile: bool = False,
     ) -> None:
-        super().__init__(validate=validate, float64_fallback=float64_fallback)
+        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile)
         self.motion = motion if motion is not None else ConstantAcceleration()
         if not initial_acceleration_std > 0:
             raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
@@ -136,28 +158,29 @@ class KalmanFilter(Estimator):
 
     def step(self, z, R, mask, dt, is_init, state):
         init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
+        x, P = la.unpack_vector(init_state), la.unpack(init_cov)
         if keys.POSTERIOR_STATE in state:
-            safe_dt = torch.where(is_init, torch.ones_like(dt), dt)  # dt of a new track is meaningless
-            pred_state, pred_cov = predict(state[keys.POSTERIOR_STATE], state[keys.POSTERIOR_COVARIANCE], *self.motion(safe_dt))
-            prior_state = torch.where(is_init[..., None], init_state, pred_state)
-            prior_cov = torch.where(is_init[..., None, None], init_cov, pred_cov)
-        else:
-            prior_state, prior_cov = init_state, init_cov
+            safe_dt = torch.where(is_init, 1.0, dt)  # a new track's dt is meaningless
+            pred_x, pred_P = predict_entries(
+                la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
+                self.motion.transition_entries(safe_dt), self.motion.process_noise_entries(safe_dt))
+            x, P = la.where(is_init, x, pred_x), la.where(is_init, P, pred_P)
+        prior_state, prior_cov = la.pack(x, like=dt), la.pack(P, like=dt)
         updates = mask & ~(used & is_init[..., None])
-        x, P = prior_state, prior_cov
         residuals, covariances, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
-            out = update(x, P, z[..., point, :], R[..., point, :, :], updates[..., point])
+            out = update_entries(x, P, la.unpack_vector(z[..., point, :]), la.unpack(R[..., point, :, :]), updates[..., point])
             x, P = out["state"], out["covariance"]
-            residuals.append(out["residual"])
-            covariances.append(out["innovation_covariance"])
+            residuals.append(la.pack(out["residual"], like=dt))
+            covariances.append(la.pack(out["innovation_covariance"], like=dt))
             log_likelihoods.append(out["log_likelihood"])
+        posterior_cov = la.pack(P, like=dt)
         return {
             keys.PRIOR_STATE: prior_state,
             keys.PRIOR_COVARIANCE: prior_cov,
-            keys.POSTERIOR_STATE: x,
-            keys.POSTERIOR_COVARIANCE: P,
-            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(P, dtype=torch.bool),
+            keys.POSTERIOR_STATE: la.pack(x, like=dt),
+            keys.POSTERIOR_COVARIANCE: posterior_cov,
+            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
             keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
             keys.INNOVATION_COVARIANCE: torch.stack(covariances, -3),
             keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, -1),

@@ -28,22 +28,28 @@ import math
 import torch
 from torch import Tensor, nn
 
+from estimators import linalg
 
-def _per_axis(block: Tensor) -> Tensor:
-    """Expand a per-axis ``[*B, 3, 3]`` matrix over (pos, vel, acc) to ``[*B, 6, 6]``.
 
-    The state interleaves the axes (x, y, vx, vy, ax, ay), so entry (i, j) of the per-axis
-    block lands at (2i + a, 2j + a) for axis a: a Kronecker product with I₂.
+def _per_axis(block: list) -> list:
+    """Place a per-axis 3x3 block over (pos, vel, acc) into the 6x6 state, once per axis.
+
+    The state interleaves the axes (x, y, vx, vy, ax, ay): entry (i, j) of the block lands at
+    (2i + a, 2j + a) for axis a; the axes do not couple (a Kronecker product with I₂).
     """
-    eye2 = torch.eye(2, dtype=block.dtype, device=block.device)
-    full = block[..., :, None, :, None] * eye2[:, None, :]
-    return full.reshape(*block.shape[:-2], 6, 6)
+    full = [[0.0] * 6 for _ in range(6)]
+    for i in range(3):
+        for j in range(3):
+            for axis in (0, 1):
+                full[2 * i + axis][2 * j + axis] = block[i][j]
+    return full
 
 
-def _discrete_noise(dt: Tensor, variance: Tensor) -> Tensor:
-    """``variance · Gamma Gammaᵀ ⊗ I₂`` with ``Gamma = [dt²/2, dt, 1]``."""
-    gamma = torch.stack([0.5 * dt * dt, dt, torch.ones_like(dt)], dim=-1)
-    return _per_axis(variance * gamma[..., :, None] * gamma[..., None, :])
+def _discrete_noise(dt: Tensor, variance: Tensor) -> list:
+    """``variance · Gamma Gammaᵀ ⊗ I₂`` with ``Gamma = [dt²/2, dt, 1]`` (entries)."""
+    gamma = [0.5 * dt * dt, dt, 1.0]
+    block = [[linalg.mul(variance, linalg.mul(gi, gj)) for gj in gamma] for gi in gamma]
+    return _per_axis(block)
 
 
 class MotionModel(nn.Module):
@@ -66,13 +72,22 @@ class MotionModel(nn.Module):
     def noise_std(self) -> Tensor:
         return self.log_noise_std.exp()
 
-    def transition(self, dt: Tensor) -> Tensor:
-        """``F(dt)``: ``[*B] -> [*B, 6, 6]``."""
+    def transition_entries(self, dt: Tensor) -> list:
+        """``F(dt)`` as a 6x6 nested list of ``[*B]`` tensors and exact constants
+        (see :mod:`estimators.linalg`); the one definition of each model's ``F``."""
         raise NotImplementedError
 
-    def process_noise(self, dt: Tensor) -> Tensor:
-        """``Q(dt)``: ``[*B] -> [*B, 6, 6]``; the noise std is cast to ``dt``'s dtype."""
+    def process_noise_entries(self, dt: Tensor) -> list:
+        """``Q(dt)`` as entries; the noise std is cast to ``dt``'s dtype."""
         return _discrete_noise(dt, self.noise_std.to(dt.dtype) ** 2)
+
+    def transition(self, dt: Tensor) -> Tensor:
+        """``F(dt)``: ``[*B] -> [*B, 6, 6]``."""
+        return linalg.pack(self.transition_entries(dt), like=dt)
+
+    def process_noise(self, dt: Tensor) -> Tensor:
+        """``Q(dt)``: ``[*B] -> [*B, 6, 6]``."""
+        return linalg.pack(self.process_noise_entries(dt), like=dt)
 
     def forward(self, dt: Tensor) -> tuple[Tensor, Tensor]:
         return self.transition(dt), self.process_noise(dt)
@@ -94,10 +109,8 @@ class ConstantVelocity(MotionModel):
         (0.5, 0.0)
     """
 
-    def transition(self, dt: Tensor) -> Tensor:
-        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
-        rows = [[one, dt, zero], [zero, one, zero], [zero, zero, zero]]
-        return _per_axis(torch.stack([torch.stack(r, -1) for r in rows], -2))
+    def transition_entries(self, dt: Tensor) -> list:
+        return _per_axis([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
 
 
 class ConstantAcceleration(MotionModel):
@@ -112,10 +125,8 @@ class ConstantAcceleration(MotionModel):
         (2.0, 2.0)
     """
 
-    def transition(self, dt: Tensor) -> Tensor:
-        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
-        rows = [[one, dt, 0.5 * dt * dt], [zero, one, dt], [zero, zero, one]]
-        return _per_axis(torch.stack([torch.stack(r, -1) for r in rows], -2))
+    def transition_entries(self, dt: Tensor) -> list:
+        return _per_axis([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
 
 
 class ConstantTurn(MotionModel):
@@ -135,7 +146,7 @@ class ConstantTurn(MotionModel):
         >>> import math, torch
         >>> F = ConstantTurn(turn_rate=math.pi / 2).transition(torch.tensor(1.0))
         >>> v = F[2:4, 2:4] @ torch.tensor([1.0, 0.0])   # a quarter turn: x-velocity -> y
-        >>> [round(float(c), 6) for c in v]
+        >>> [round(float(c), 6) + 0.0 for c in v]
         [0.0, 1.0]
     """
 
@@ -145,7 +156,7 @@ class ConstantTurn(MotionModel):
             raise ValueError(f"turn_rate must be finite, got {turn_rate}")
         self.turn_rate = float(turn_rate)
 
-    def transition(self, dt: Tensor) -> Tensor:
+    def transition_entries(self, dt: Tensor) -> list:
         w = self.turn_rate
         angle = w * dt
         sin, cos = torch.sin(angle), torch.cos(angle)
@@ -153,17 +164,15 @@ class ConstantTurn(MotionModel):
         # is the normalised sin(πx)/(πx)).
         sin_over_w = dt * torch.sinc(angle / math.pi)
         one_minus_cos_over_w = dt * torch.sin(0.5 * angle) * torch.sinc(angle / (2 * math.pi))
-        one, zero = torch.ones_like(dt), torch.zeros_like(dt)
         # State order (x, y, vx, vy, ax, ay).
-        rows = [
-            [one, zero, sin_over_w, -one_minus_cos_over_w, zero, zero],
-            [zero, one, one_minus_cos_over_w, sin_over_w, zero, zero],
-            [zero, zero, cos, -sin, zero, zero],
-            [zero, zero, sin, cos, zero, zero],
-            [zero, zero, -w * sin, -w * cos, zero, zero],  # ax' = -ω vy'
-            [zero, zero, w * cos, -w * sin, zero, zero],  # ay' = +ω vx'
+        return [
+            [1.0, 0.0, sin_over_w, -one_minus_cos_over_w, 0.0, 0.0],
+            [0.0, 1.0, one_minus_cos_over_w, sin_over_w, 0.0, 0.0],
+            [0.0, 0.0, cos, -sin, 0.0, 0.0],
+            [0.0, 0.0, sin, cos, 0.0, 0.0],
+            [0.0, 0.0, -w * sin, -w * cos, 0.0, 0.0],  # ax' = -ω vy'
+            [0.0, 0.0, w * cos, -w * sin, 0.0, 0.0],  # ay' = +ω vx'
         ]
-        return torch.stack([torch.stack(r, -1) for r in rows], -2)
 
     def extra_repr(self) -> str:
         return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()

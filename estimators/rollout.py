@@ -2,25 +2,26 @@
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 
-from estimators import keys
 from estimators.base import Estimator
 
 
-def rollout(estimator: Estimator, sequence: TensorDictBase) -> TensorDictBase:
+def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBase | None = None) -> TensorDictBase:
     """Run ``estimator`` over the last batch dim of ``sequence`` and stack its outputs.
 
     Each step gets the step's inputs plus the estimator's ``state_keys`` from the previous
     step's outputs; a step with ``is_init`` true restarts that track, mid-sequence too.
     Calling ``estimator`` step by step and carrying the state yourself gives the same
-    result: ``forward`` is one step.
+    result: ``forward`` is one step. An estimator may run whole sequences faster
+    (:meth:`~estimators.base.Estimator.run_sequence`, which this calls).
 
     Args:
         estimator: any :class:`~estimators.base.Estimator`.
         sequence: a tensordict with batch dims ``[*B, T]`` holding the step inputs of
-            the schema; its first step must start every track (``is_init`` true).
+            the schema; without ``state`` its first step must start every track.
+        state: optional ``[*B]`` tensordict of the estimator's ``state_keys`` to continue
+            from (the previous window's last step; detach it to truncate backpropagation).
 
     Returns:
         A tensordict ``[*B, T]`` with the estimator's ``out_keys``.
@@ -35,17 +36,6 @@ def rollout(estimator: Estimator, sequence: TensorDictBase) -> TensorDictBase:
     """
     if sequence.batch_dims < 1:
         raise ValueError(f"sequence needs batch dims [*B, T], got batch_size {tuple(sequence.batch_size)}")
-    steps = sequence.batch_size[-1]
-    if steps == 0:
+    if sequence.batch_size[-1] == 0:
         raise ValueError("sequence has no steps (T = 0)")
-    in_keys = list(keys.STEP_INPUT_KEYS)
-    outputs = []
-    carried = None
-    for t in range(steps):
-        step = sequence[..., t].select(*in_keys, strict=False)
-        if carried is not None:
-            step.update(carried)
-        out = estimator(step)
-        carried = out.select(*estimator.state_keys)
-        outputs.append(out.select(*estimator.out_keys))
-    return torch.stack(outputs, dim=sequence.batch_dims - 1)
+    return estimator.run_sequence(sequence, state)

@@ -33,6 +33,7 @@ from torch import Tensor
 
 from estimators import keys
 from estimators.base import Estimator
+from estimators.rollout import rollout
 
 
 def is_finite(loss: Tensor) -> bool:
@@ -95,8 +96,6 @@ def truncated_windows(estimator: Estimator, sequence: TensorDictBase, window: in
     crossing a window boundary is detached, so gradients stop there (truncated
     backpropagation through time) while the filtering itself is exactly the full run's.
 
-    Uses the estimator's ``run_sequence(sequence, state)`` when it has one (KalmanNet),
-    otherwise a step loop like :func:`~estimators.rollout.rollout` that starts from the carried state.
     """
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
@@ -104,22 +103,6 @@ def truncated_windows(estimator: Estimator, sequence: TensorDictBase, window: in
     state = None
     for start in range(0, steps, window):
         inputs = sequence[..., start : start + window]
-        if hasattr(estimator, "run_sequence"):
-            outputs = estimator.run_sequence(inputs, state)
-        else:
-            outputs = _rollout_from(estimator, inputs, state)
+        outputs = rollout(estimator, inputs, state)
         yield inputs, outputs
         state = outputs[..., -1].select(*estimator.state_keys).detach()
-
-
-def _rollout_from(estimator: Estimator, inputs: TensorDictBase, state: TensorDictBase | None) -> TensorDictBase:
-    """:func:`~estimators.rollout.rollout` that may start from a carried ``state``."""
-    outputs, carried = [], state
-    for t in range(inputs.batch_size[-1]):
-        step = inputs[..., t].select(*keys.STEP_INPUT_KEYS, strict=False)
-        if carried is not None:
-            step.update(carried)
-        out = estimator(step)
-        carried = out.select(*estimator.state_keys)
-        outputs.append(out.select(*estimator.out_keys))
-    return torch.stack(outputs, dim=inputs.batch_dims - 1)

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import KalmanFilter, KalmanNet, keys, rollout
+from estimators import Estimator, KalmanFilter, KalmanNet, keys, rollout
 from estimators.implied_covariance import implied_covariance, normalised_innovation_squared
 from estimators.kalman import initial_estimate, update
 from estimators.kalmannet import GainNetwork
@@ -272,8 +272,8 @@ def test_run_sequence_equals_rollout_and_step_by_step():
     seq[keys.IS_INIT][1, 5] = True
     seq[keys.DT][1, 5] = 0.0
     seq[keys.MEASUREMENT_MASK][1, 5, 0] = True
-    reference = rollout(knet, seq)
-    assert_same(knet.run_sequence(seq), reference, atol=1e-6)
+    reference = Estimator.run_sequence(knet, seq)  # the generic step-by-step loop
+    assert_same(rollout(knet, seq), reference, atol=1e-6)  # rollout takes KalmanNet's fast path
     # Truncated windows carry the state exactly: the same filtering as one run.
     windows = [out for _, out in truncated_windows(knet, seq, window=5)]
     assert_same(torch.cat(windows, 1), reference, atol=1e-6)
