@@ -5,6 +5,7 @@ from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter
 from estimators.kalmannet import KalmanNet
+from estimators.oracle import OracleFilter
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 from estimators.rollout import rollout
 
@@ -17,6 +18,7 @@ __all__ = [
     "KalmanFilter",
     "KalmanNet",
     "MotionModel",
+    "OracleFilter",
     "keys",
     "rollout",
 ]

@@ -37,13 +37,18 @@ class Estimator(TensorDictModuleBase):
             algebra into one loop over the tracks; the first call of each shape compiles, which
             takes seconds). Falls back to eager, with a warning, where compilation fails.
 
-    Subclasses set ``state_keys`` (the outputs the next step reads back) and
-    ``extra_out_keys`` (their own outputs beyond the shared ones), and implement
+    Subclasses set ``state_keys`` (the outputs the next step reads back),
+    ``extra_out_keys`` (their own outputs beyond the shared ones) and, rarely,
+    ``extra_in_keys`` (step inputs beyond the measurement: the oracle reads the truth),
+    and implement
     :meth:`step` and :meth:`state_spec`.
     """
 
     state_keys: tuple = ()
     extra_out_keys: tuple = ()
+    extra_in_keys: tuple = ()
+    # The covariances ([*B, ..., n, n]) that must be factorable, else float64_fallback redoes the step.
+    factorable_keys: tuple = (keys.POSTERIOR_COVARIANCE,)
 
     def __init__(self, validate: bool = True, float64_fallback: bool = True, compile: bool = False) -> None:
         super().__init__()
@@ -51,7 +56,7 @@ class Estimator(TensorDictModuleBase):
         self.float64_fallback = float64_fallback
         self.compile = compile
         self._compiled_step = None
-        self.in_keys = [*keys.STEP_INPUT_KEYS, *self.state_keys]
+        self.in_keys = [*keys.STEP_INPUT_KEYS, *self.extra_in_keys, *self.state_keys]
         out = [*keys.COMMON_OUTPUT_KEYS]
         out += [k for k in (*self.extra_out_keys, *self.state_keys) if k not in out]
         self.out_keys = out
@@ -74,7 +79,7 @@ class Estimator(TensorDictModuleBase):
             dt: ``[*B]`` seconds since the previous step (ignored where ``is_init``).
             is_init: ``[*B]`` bool, this step starts the track.
             state: the previous step's ``state_keys`` (absent entries where every track
-                starts here).
+                starts here), and this step's ``extra_in_keys``.
 
         Returns:
             A dict from nested key to tensor: every key of ``out_keys``.
@@ -101,7 +106,7 @@ class Estimator(TensorDictModuleBase):
         that gives the same result."""
         outputs, carried = [], state
         for t in range(sequence.batch_size[-1]):
-            step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, strict=False)
+            step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)
             if carried is not None:
                 step.update(carried)
             out = self(step)
@@ -113,7 +118,7 @@ class Estimator(TensorDictModuleBase):
         state_keys = self.state_keys
         if self.validate:
             check_step_inputs(tensordict, state_keys)
-        state = {k: tensordict.get(k) for k in state_keys if tensordict.get(k, None) is not None}
+        state = {k: tensordict.get(k) for k in (*state_keys, *self.extra_in_keys) if tensordict.get(k, None) is not None}
         inputs = (
             tensordict.get(keys.MEASUREMENT_Z),
             tensordict.get(keys.MEASUREMENT_R),
@@ -142,7 +147,10 @@ class Estimator(TensorDictModuleBase):
 
     def _recompute_unfactorable(self, inputs: tuple, state: dict, outputs: dict) -> dict:
         """Redo, in float64, the step of the tracks whose posterior is not factorable."""
-        bad = ~linalg.is_positive_definite(outputs[keys.POSTERIOR_COVARIANCE])
+        batch = outputs[keys.POSTERIOR_COVARIANCE].shape[:-2]
+        bad = torch.zeros(batch, dtype=torch.bool, device=inputs[0].device)
+        for key in self.factorable_keys:
+            bad = bad | ~linalg.is_positive_definite(outputs[key]).reshape(*batch, -1).all(-1)
         if not bad.any():
             return outputs
 

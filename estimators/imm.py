@@ -88,6 +88,7 @@ class IMM(Estimator):
 
     state_keys = (keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
     extra_out_keys = (keys.IMM_PRIOR_PROBABILITIES,)
+    factorable_keys = (keys.POSTERIOR_COVARIANCE, keys.IMM_COVARIANCE)  # each model's, too
 
     def __init__(
         self,

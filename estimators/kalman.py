@@ -156,14 +156,22 @@ class KalmanFilter(Estimator):
             raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
         self.initial_acceleration_std = float(initial_acceleration_std)
 
-    def step(self, z, R, mask, dt, is_init, state):
+    def initial_entries(self, z, R, mask, state) -> tuple[la.Vector, la.Matrix, Tensor]:
+        """A track's start (entries) and the point it consumed; see :func:`initial_estimate`."""
         init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
-        x, P = la.unpack_vector(init_state), la.unpack(init_cov)
+        return la.unpack_vector(init_state), la.unpack(init_cov), used
+
+    def predict_entries(self, state: dict, dt: Tensor) -> tuple[la.Vector, la.Matrix]:
+        """The prior from the previous posterior with the motion model's ``F(dt)``, ``Q(dt)``."""
+        return predict_entries(
+            la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
+            self.motion.transition_entries(dt), self.motion.process_noise_entries(dt))
+
+    def step(self, z, R, mask, dt, is_init, state):
+        x, P, used = self.initial_entries(z, R, mask, state)
         if keys.POSTERIOR_STATE in state:
             safe_dt = torch.where(is_init, 1.0, dt)  # a new track's dt is meaningless
-            pred_x, pred_P = predict_entries(
-                la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
-                self.motion.transition_entries(safe_dt), self.motion.process_noise_entries(safe_dt))
+            pred_x, pred_P = self.predict_entries(state, safe_dt)
             x, P = la.where(is_init, x, pred_x), la.where(is_init, P, pred_P)
         prior_state, prior_cov = la.pack(x, like=dt), la.pack(P, like=dt)
         updates = mask & ~(used & is_init[..., None])

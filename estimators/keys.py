@@ -86,6 +86,9 @@ KALMANNET_COVARIANCE_VALID = ("kalmannet", "covariance_valid")
 # no update happened); where False the log-likelihood is NaN.
 KALMANNET_INNOVATION_VALID = ("kalmannet", "innovation_valid")
 
+# --- the oracle's (estimators.oracle) -----------------------------------------------------
+ORACLE_ACCELERATION = ("oracle", "acceleration")  # [*B, 2] the true acceleration at the last step
+
 STEP_INPUT_KEYS = (MEASUREMENT_Z, MEASUREMENT_R, MEASUREMENT_MASK, DT, IS_INIT)
 COMMON_OUTPUT_KEYS = (
     PRIOR_STATE,

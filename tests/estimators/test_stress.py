@@ -1,10 +1,12 @@
 """float32 under ill-conditioning: R ~ 1e-6, P0 = 1e4·I, 10,000 steps."""
 
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, KalmanFilter, keys
+from estimators import IMM, KalmanFilter, keys, rollout
 
 
 @pytest.mark.parametrize("make", [KalmanFilter, IMM], ids=["KalmanFilter", "IMM"])
@@ -40,3 +42,15 @@ def test_float32_stays_positive_definite(make):
         state = {k: out[k] for k in estimator.state_keys}
     error = (out[keys.POSTERIOR_STATE][:, :2] - truth[:, :2]).abs().max()
     assert error < 1e-2
+
+
+def test_imm_float32_keeps_every_model_factorable_on_a_recorded_window():
+    """A converted window (3 points sharing a radial-only velocity: tangential std ~30 m/s,
+    radial ~0.45) once made the CA model's float32 covariance indefinite (eigenvalue -6)
+    and the next step NaN, while the combined posterior stayed factorable. The fallback now
+    checks every model's covariance."""
+    stored = torch.load(Path(__file__).parent / "data" / "imm_float32_window.pt")
+    window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[1, 3])
+    out = rollout(IMM(), window)
+    assert torch.isfinite(out[keys.POSTERIOR_STATE]).all()
+    assert (torch.linalg.cholesky_ex(out[keys.IMM_COVARIANCE]).info == 0).all()

@@ -1,0 +1,80 @@
+"""The oracle: a Kalman filter told the true manoeuvre, a floor to read the others against.
+
+It knows what no real filter can, the target's true acceleration at every step (the
+simulator's manoeuvre program: speeding up, braking, turning), and uses it as a known input
+to a constant-velocity model; measurement noise and R are the same as everyone else's. What
+remains for it to estimate is position and velocity from the same radar points, so its
+errors are those the measurements themselves impose. It needs ground-truth acceleration
+(``("target", "state")[..., 4:6]`` known), which only simulated data have.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor
+from torchrl.data import Unbounded
+
+from estimators import keys
+from estimators import linalg as la
+from estimators.kalman import KalmanFilter
+from estimators.motion import ConstantVelocity
+
+ORACLE_ACCELERATION = keys.ORACLE_ACCELERATION
+
+class OracleFilter(KalmanFilter):
+    """Kalman filter with the true acceleration as a known input (reads the targets).
+
+    Prediction integrates the true acceleration over the step (trapezoid of the previous and
+    current step's values): ``p += v dt + ā dt²/2``, ``v += ā dt``, ``a = a_true``. The
+    residual process noise (the trapezoid's error between samples) is DWNA with
+    ``residual_std``.
+
+    Args:
+        residual_std: std of the per-step acceleration the known input misses (m/s²).
+        validate, float64_fallback, compile: see :class:`~estimators.base.Estimator`.
+
+    Example:
+        >>> from estimators import rollout
+        >>> from estimators.testing import random_sequence
+        >>> out = rollout(OracleFilter(), random_sequence(batch=2, steps=5))
+        >>> out["posterior", "state"].shape
+        torch.Size([2, 5, 6])
+    """
+
+    state_keys = (*KalmanFilter.state_keys, ORACLE_ACCELERATION)
+    extra_in_keys = (keys.TARGET_STATE, keys.TARGET_MASK)
+
+    def __init__(self, residual_std: float = 0.1, validate: bool = True, float64_fallback: bool = True,
+                 compile: bool = False) -> None:
+        super().__init__(motion=ConstantVelocity(noise_std=residual_std), initial_acceleration_std=residual_std,
+                         validate=validate, float64_fallback=float64_fallback, compile=compile)
+
+    @staticmethod
+    def _true_acceleration(state: dict) -> Tensor:
+        known = state[keys.TARGET_MASK][..., keys.ACCELERATION]
+        if not bool(known.all()):
+            raise ValueError(f"key {keys.TARGET_MASK!r}: the oracle needs the true acceleration at every step "
+                             "(simulated ground truth); some steps do not have it")
+        return state[keys.TARGET_STATE][..., keys.ACCELERATION]
+
+    def state_spec(self, batch_shape, dtype, device):
+        return {ORACLE_ACCELERATION: Unbounded(shape=(*batch_shape, 2), dtype=dtype, device=device)}
+
+    def initial_entries(self, z, R, mask, state):
+        x, P, used = super().initial_entries(z, R, mask, state)
+        acceleration = self._true_acceleration(state)
+        return [*x[:4], acceleration[..., 0], acceleration[..., 1]], P, used
+
+    def predict_entries(self, state: dict, dt: Tensor):
+        x, P = super().predict_entries(state, dt)
+        now = self._true_acceleration(state)
+        mean = 0.5 * (state[ORACLE_ACCELERATION] + now)
+        for axis in (0, 1):
+            x[axis] = x[axis] + 0.5 * dt * dt * mean[..., axis]
+            x[2 + axis] = x[2 + axis] + dt * mean[..., axis]
+            x[4 + axis] = now[..., axis]
+        return x, P
+
+    def step(self, z, R, mask, dt, is_init, state):
+        out = super().step(z, R, mask, dt, is_init, state)
+        out[ORACLE_ACCELERATION] = self._true_acceleration(state)
+        return out
