@@ -173,6 +173,11 @@ class KalmanNet(Estimator):
         state_scale: per-component units of the network (6 positive numbers, default
             ones); see the module docstring, "Input scaling".
         in_mult, out_mult: width multipliers (the reference's 5 and 40).
+        zero_initial_gain: start FC2's output layer at zero, so the untrained filter is the
+            motion model's prediction (K = 0) and training grows the gain from there. With the
+            reference's random initialisation the untrained closed loop is unstable on radar
+            clusters: every training loss of the study's default data was non-finite (126 of
+            126 steps skipped, measured), so nothing was ever learned.
         validate: check each step's inputs.
 
     Example:
@@ -197,6 +202,7 @@ class KalmanNet(Estimator):
         state_scale: Sequence[float] | Tensor | None = None,
         in_mult: int = 5,
         out_mult: int = 40,
+        zero_initial_gain: bool = True,
         validate: bool = True,
     ) -> None:
         # No float64 fallback: it recomputes tracks whose 6x6 posterior is not factorable,
@@ -205,6 +211,9 @@ class KalmanNet(Estimator):
         super().__init__(validate=validate, float64_fallback=False)
         self.motion = motion if motion is not None else ConstantAcceleration()
         self.gain_network = GainNetwork(M, N, in_mult, out_mult)
+        if zero_initial_gain:
+            nn.init.zeros_(self.gain_network.fc2[2].weight)
+            nn.init.zeros_(self.gain_network.fc2[2].bias)
         self.register_buffer("initial_hidden_q", _matrix_tensor(initial_q, M, 1.0, "initial_q").flatten())
         self.register_buffer("initial_hidden_sigma", _matrix_tensor(initial_sigma, M, 0.0, "initial_sigma").flatten())
         self.register_buffer("initial_hidden_s", _matrix_tensor(initial_s, N, 1.0, "initial_s").flatten())

@@ -59,7 +59,7 @@ def chi2_interval(dof: int, probability: float = 0.95) -> tuple[float, float]:
     return quantile(tail), quantile(1 - tail)
 
 
-def _mahalanobis(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def mahalanobis(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``rᵀC⁻¹r``, ``log sqrt(det C)`` and where C was positive definite."""
     cholesky, info = torch.linalg.cholesky_ex(covariance)
     ok = info == 0
@@ -144,7 +144,7 @@ class EstimationMetrics(Metric):
         known = td.get(keys.POSTERIOR_COVARIANCE_KNOWN, None)
         block_known = torch.ones(batch, dtype=torch.bool, device=td.device) if known is None else known[..., PV, PV].all((-1, -2))
         covariance = torch.where(block_known[..., None, None], covariance, torch.eye(4, dtype=f64, device=td.device))
-        nees, log_volume, positive = _mahalanobis(error[..., PV], covariance)
+        nees, log_volume, positive = mahalanobis(error[..., PV], covariance)
         volume_valid = step_mask & block_known
         nees_valid = volume_valid & target_known[..., PV].all(-1)
         self._accumulate("nees", nees, nees_valid & positive, (nees_valid & ~positive).sum(), self.nees_interval)
@@ -155,7 +155,7 @@ class EstimationMetrics(Metric):
         innovation_cov = td.get(keys.INNOVATION_COVARIANCE).to(f64)
         updated = td.get(keys.INNOVATION_MASK).bool() & step_mask[..., None]
         eye4 = torch.eye(4, dtype=f64, device=td.device)
-        nis, _, nis_positive = _mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
+        nis, _, nis_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
         self._accumulate("nis", nis, updated & nis_positive, (updated & ~nis_positive).sum(), self.nis_interval)
 
         if self.keep_traces:

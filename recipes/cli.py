@@ -1,5 +1,6 @@
 """The ``kalmanbench`` command: one entry point, subcommands dispatched by their first word.
 
+    kalmanbench study [--preset P] [--data ROOT] [--out DIR]   the whole study: data, training, report
     kalmanbench data simulate|convert ...        make or convert a RadarScenes-layout dataset
     kalmanbench fit|validate|test|predict ...    LightningCLI over EstimatorTask + RadarClusterDataModule
 
@@ -49,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         from datamodules.cli import main as data_main
 
         return data_main(rest)
+    if command == "study":
+        from recipes.study import main as study_main
+
+        return study_main(rest)
     if command in TRAINER_COMMANDS:
         try:
             trainer_cli(argv)

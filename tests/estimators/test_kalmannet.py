@@ -36,7 +36,7 @@ def test_parameter_count_equals_reference_architecture():
     net = GainNetwork()
     assert sum(p.numel() for p in net.parameters()) == 187_788
     # KalmanNet itself adds no trainable parameters beyond the gain network.
-    trainable = sum(p.numel() for p in KalmanNet().parameters() if p.requires_grad)
+    trainable = sum(p.numel() for p in KalmanNet(zero_initial_gain=False).parameters() if p.requires_grad)
     assert trainable == 187_788
 
 
@@ -84,7 +84,7 @@ def test_initial_hidden_states_and_first_step_features():
 def test_update_uses_motion_prior_and_network_gain():
     """One update by hand: x⁻ = F x⁺, features F1–F4, x⁺ = x⁻ + K(z − Hx⁻)."""
     torch.manual_seed(1)
-    knet = KalmanNet().double()
+    knet = KalmanNet(zero_initial_gain=False).double()
     seq = random_sequence(batch=3, steps=3, n_points=1, dtype=torch.float64, missed_probability=0.0)
     out = rollout(knet, seq)
     t = 2
@@ -112,7 +112,7 @@ def test_update_uses_motion_prior_and_network_gain():
 
 def test_state_scale_changes_units_not_the_filter_when_trivial():
     torch.manual_seed(2)
-    base = KalmanNet()
+    base = KalmanNet(zero_initial_gain=False)
     scaled = KalmanNet(state_scale=[1.0] * 6)
     scaled.load_state_dict(base.state_dict(), strict=False)
     seq = random_sequence(batch=2, steps=6)
@@ -187,7 +187,7 @@ def test_optimal_gain_through_schema_path_matches_kalman_filter():
 def test_acceleration_block_unknown_and_missed_step_knows_nothing():
     seq = random_sequence(batch=4, steps=8, n_points=2, seed=4, missed_probability=0.0)
     seq[keys.MEASUREMENT_MASK][:, 5] = False  # a missed detection for everyone
-    out = rollout(KalmanNet(), seq)
+    out = rollout(KalmanNet(zero_initial_gain=False), seq)
     known = out[keys.POSTERIOR_COVARIANCE_KNOWN]
     cov = out[keys.POSTERIOR_COVARIANCE]
     assert not known[..., 4:, 4:].any() and torch.isnan(cov[..., 4:, 4:]).all()
@@ -215,7 +215,7 @@ def test_indefinite_implied_covariance_is_flagged():
 
 def test_masked_points_and_missed_steps_leave_hidden_state_unchanged():
     torch.manual_seed(5)
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     seq = random_sequence(batch=4, steps=10, n_points=3, seed=5)
     mask = seq[keys.MEASUREMENT_MASK]
     mask[:, 6] = False  # missed step
@@ -245,7 +245,7 @@ def test_masked_points_and_missed_steps_leave_hidden_state_unchanged():
 
 def test_reset_mid_sequence_equals_fresh_start():
     torch.manual_seed(6)
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     seq = random_sequence(batch=3, steps=16, n_points=2, seed=6)
     seq[keys.IS_INIT][:, 9] = True
     seq[keys.DT][:, 9] = 0.0
@@ -267,7 +267,7 @@ def test_reset_mid_sequence_equals_fresh_start():
 
 def test_run_sequence_equals_rollout_and_step_by_step():
     torch.manual_seed(7)
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     seq = random_sequence(batch=4, steps=12, n_points=3, seed=7)
     seq[keys.IS_INIT][1, 5] = True
     seq[keys.DT][1, 5] = 0.0
@@ -286,7 +286,7 @@ def test_run_sequence_equals_rollout_and_step_by_step():
 @pytest.mark.parametrize("batch_shape", [(), (5,), (2, 3)], ids=["scalar", "flat", "nested"])
 def test_any_batch_shape(batch_shape):
     torch.manual_seed(8)
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     n = math.prod(batch_shape)
     seq = random_sequence(batch=n, steps=4, n_points=2, seed=8)
     shaped = seq.reshape(*batch_shape, 4)
@@ -299,22 +299,22 @@ def test_any_batch_shape(batch_shape):
 
 def test_float64_and_bad_inputs():
     seq64 = random_sequence(batch=2, steps=3, dtype=torch.float64)
-    out = rollout(KalmanNet().double(), seq64)
+    out = rollout(KalmanNet(zero_initial_gain=False).double(), seq64)
     assert out[keys.POSTERIOR_STATE].dtype == torch.float64
     with pytest.raises(ValueError, match=r"'measurement', 'z'.*float64"):
-        rollout(KalmanNet(), seq64)
+        rollout(KalmanNet(zero_initial_gain=False), seq64)
     seq = random_sequence(batch=2, steps=3)
     step = seq[:, 0].clone()
     step[keys.MEASUREMENT_R] = -step[keys.MEASUREMENT_R]
     with pytest.raises(ValueError, match="'measurement', 'R'"):
-        KalmanNet()(step)
+        KalmanNet(zero_initial_gain=False)(step)
     later = seq[:, 1].clone()
     with pytest.raises(ValueError, match=r"'posterior', 'state'.*missing"):
-        KalmanNet()(later)  # a continuing track without its state
+        KalmanNet(zero_initial_gain=False)(later)  # a continuing track without its state
 
 
 def test_hidden_state_never_on_module_and_gradients_flow():
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     before = {k: v.clone() for k, v in knet.state_dict().items()}
     seq = random_sequence(batch=3, steps=6)
     out = knet.run_sequence(seq)
@@ -329,7 +329,7 @@ def test_hidden_state_never_on_module_and_gradients_flow():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     torch.manual_seed(9)
-    knet = KalmanNet().double()
+    knet = KalmanNet(zero_initial_gain=False).double()
     seq = random_sequence(batch=3, steps=8, n_points=3, dtype=torch.float64)
     cpu = knet.run_sequence(seq)
     gpu = knet.cuda().run_sequence(seq.cuda())
@@ -341,7 +341,7 @@ def test_cuda_matches_cpu():
 
 
 def test_guarded_step_skips_non_finite_loss_and_gradient():
-    knet = KalmanNet()
+    knet = KalmanNet(zero_initial_gain=False)
     optimiser = torch.optim.Adam(knet.parameters(), lr=1e-3)
     before = [p.detach().clone() for p in knet.parameters()]
     seq = random_sequence(batch=2, steps=4)
@@ -414,3 +414,15 @@ def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread):
     assert trained_db - kf_db < 1.5
     assert trained_db > kf_db - 0.1  # nobody beats the optimal filter (sanity of the comparison)
     assert untrained_db - trained_db > 10.0
+
+
+def test_default_initial_gain_is_zero_so_the_untrained_filter_is_the_prediction():
+    seq = random_sequence(batch=3, steps=6, n_points=2, seed=11)
+    out = rollout(KalmanNet(), seq)
+    assert (out[keys.KALMANNET_GAIN] == 0).all()
+    # K = 0: the posterior is the prior, which is the motion model's prediction.
+    torch.testing.assert_close(out[keys.POSTERIOR_STATE][:, 1:], out[keys.PRIOR_STATE][:, 1:])
+    # ... and it still learns: the output layer gets a gradient.
+    knet = KalmanNet()
+    rollout(knet, seq)[keys.POSTERIOR_STATE].square().sum().backward()
+    assert knet.gain_network.fc2[2].weight.grad.abs().sum() > 0
