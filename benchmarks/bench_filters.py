@@ -1,6 +1,8 @@
 """Kalman filter and 4-model IMM throughput (track-steps/s) beside filterpy, with peak memory.
 
 Each configuration runs in a fresh subprocess so that its peak resident memory is its own.
+Tracks are filtered scan by scan (one ``forward`` per step, state carried, outputs not
+kept), as a tracking pipeline runs them; the peers' loops keep nothing either.
 filterpy loops over tracks in Python, so its rate does not depend on N: it is measured on a
 subset of the same tracks and quoted per track-step.
 
@@ -30,25 +32,35 @@ N_POINTS = 1  # one 4-D point per step, the peers' setting (DESIGN.md "Speed")
 def make_estimator(name: str, dtype: torch.dtype, compile: bool):
     from estimators import IMM, KalmanFilter
 
-    estimator = (KalmanFilter if name == "kf" else IMM)(validate=False)
-    estimator = estimator.to(dtype)
-    return estimator
+    estimator = (KalmanFilter if name == "kf" else IMM)(validate=False, compile=compile)
+    return estimator.to(dtype)
+
+
+def scan_by_scan(estimator, steps: list) -> None:
+    """What a tracking pipeline does: one forward per scan, the state carried, nothing kept."""
+    carried = None
+    for step in steps:
+        step = step.clone(False)
+        if carried is not None:
+            step.update(carried)
+        carried = estimator(step).select(*estimator.state_keys)
 
 
 def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: bool) -> dict:
-    from estimators import rollout
+    from estimators import keys
     from estimators.testing import random_sequence
 
-    torch.set_num_threads(torch.get_num_threads())
     dtype = getattr(torch, dtype_name)
     seq = random_sequence(batch=n_tracks, steps=STEPS, n_points=N_POINTS, dtype=dtype, seed=0, missed_probability=0.05)
+    steps = [seq[:, t].select(*keys.STEP_INPUT_KEYS).contiguous() for t in range(STEPS)]
+    del seq
     estimator = make_estimator(name, dtype, compile)
     with torch.no_grad():
-        rollout(estimator, seq[: min(n_tracks, 64), :5])  # warm-up
+        scan_by_scan(estimator, steps[:3])  # warm-up (and, with --compile, the compilation)
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            rollout(estimator, seq)
+            scan_by_scan(estimator, steps)
             times.append(time.perf_counter() - start)
     best = min(times)
     return {
@@ -127,7 +139,7 @@ def main() -> None:
     parser.add_argument("--filters", nargs="+", default=["kf", "imm"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--filterpy-tracks", type=int, default=100, help="tracks filterpy loops over")
-    parser.add_argument("--compile", action="store_true", help="(reserved) torch.compile the step")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the estimators' step (compile time excluded)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "filters.json")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--impl", default="ours", help=argparse.SUPPRESS)
@@ -147,7 +159,9 @@ def main() -> None:
         print(f"{name:6} {'filterpy':12} {'float64':8} {'(loop)':>7} {reference['track_steps_per_s']:14,.0f} {1.0:11.1f} {'':>12}")
         for dtype in args.dtypes:
             for n in args.sizes:
-                r = spawn("--filter", name, "--n-tracks", str(n), "--dtype", dtype, "--repeats", str(args.repeats))
+                r = spawn("--filter", name, "--n-tracks", str(n), "--dtype", dtype, "--repeats", str(args.repeats),
+                          *(["--compile"] if args.compile else []))
+                r["compiled"] = args.compile
                 r["ratio_vs_filterpy"] = r["track_steps_per_s"] / reference["track_steps_per_s"]
                 results.append(r)
                 print(f"{name:6} {'kalmanbench':12} {dtype:8} {n:7d} {r['track_steps_per_s']:14,.0f} "
