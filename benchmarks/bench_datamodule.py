@@ -23,15 +23,18 @@ from estimators import KalmanNet, keys, rollout
 from estimators.losses import DistanceWeightedLoss
 
 
-def loader_rate(root: str, window: int, batch_size: int, workers: int, passes: int) -> float:
+def loader_rate(root: str, window: int, batch_size: int, workers: int, passes: int) -> tuple[float, float]:
+    """Windows/s of a first pass (worker start-up included) and of the passes after it."""
     dataset = ClusterWindows(root, "train", window, batch_size, shuffle=True, shuffle_buffer=256)
-    loader = DataLoader(dataset, batch_size=None, collate_fn=_already_batched, num_workers=workers)
-    windows, start = 0, time.perf_counter()
-    for epoch in range(passes):
-        dataset.set_epoch(epoch)
+    loader = DataLoader(dataset, batch_size=None, collate_fn=_already_batched, num_workers=workers,
+                        persistent_workers=workers > 0)
+    rates = []
+    for _ in range(passes):
+        windows, start = 0, time.perf_counter()
         for batch in loader:
             windows += batch.batch_size[0]
-    return windows / (time.perf_counter() - start)
+        rates.append(windows / (time.perf_counter() - start))
+    return rates[0], max(rates[1:]) if len(rates) > 1 else rates[0]
 
 
 def training_rate(root: str, window: int, batch_size: int, batches: int) -> float:
@@ -73,11 +76,12 @@ def main() -> None:
     rows = []
     print(f"dataset {root}: {manifest['splits']['train']['windows']} training windows of K = {window}, batch {args.batch_size}")
     print(f"KalmanNet training consumes {consumed:,.1f} windows/s")
-    print(f"{'workers':>7} {'windows/s':>12} {'x training':>11}")
+    print(f"{'workers':>7} {'first pass':>11} {'windows/s':>10} {'x training':>11}   (later passes; workers persist)")
     for workers in (0, 1, 2):
-        rate = loader_rate(root, window, args.batch_size, workers, args.passes)
-        rows.append({"workers": workers, "windows_per_s": rate, "ratio_vs_training": rate / consumed})
-        print(f"{workers:7d} {rate:12,.0f} {rate / consumed:11.1f}")
+        first, rate = loader_rate(root, window, args.batch_size, workers, args.passes)
+        rows.append({"workers": workers, "first_pass_windows_per_s": first, "windows_per_s": rate,
+                     "ratio_vs_training": rate / consumed})
+        print(f"{workers:7d} {first:11,.0f} {rate:10,.0f} {rate / consumed:11.1f}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.json.with_suffix(".tmp")
     tmp.write_text(json.dumps({"dataset": root, "window": window, "batch_size": args.batch_size,

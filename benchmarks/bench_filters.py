@@ -51,8 +51,12 @@ def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: b
     from estimators.testing import random_sequence
 
     dtype = getattr(torch, dtype_name)
-    seq = random_sequence(batch=n_tracks, steps=STEPS, n_points=N_POINTS, dtype=dtype, seed=0, missed_probability=0.05)
-    steps = [seq[:, t].select(*keys.STEP_INPUT_KEYS).contiguous() for t in range(STEPS)]
+    # Throughput does not depend on the numbers: make at most 10k tracks and tile them, so
+    # generating the data does not dominate the peak memory.
+    made = min(n_tracks, 10_000)
+    seq = random_sequence(batch=made, steps=STEPS, n_points=N_POINTS, dtype=dtype, seed=0, missed_probability=0.05)
+    tiles = -(-n_tracks // made)
+    steps = [torch.cat([seq[:, t].select(*keys.STEP_INPUT_KEYS)] * tiles)[:n_tracks].contiguous() for t in range(STEPS)]
     del seq
     estimator = make_estimator(name, dtype, compile)
     with torch.no_grad():

@@ -16,7 +16,7 @@ from torchrl.data import Unbounded
 from estimators import keys
 from estimators import linalg as la
 from estimators.base import Estimator
-from estimators.kalman import initial_estimate, predict_entries, update_entries
+from estimators.kalman import initial_estimate, predict_entries, schema_outputs, update_entries
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 
 # Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
@@ -190,17 +190,9 @@ class IMM(Estimator):
             states, covs = out["state"], out["covariance"]
         probabilities = log_weights.exp()
         posterior_state, posterior_cov = combine(probabilities, states, covs)
-        posterior_cov = la.pack(posterior_cov, like=dt)
         return {
-            keys.PRIOR_STATE: la.pack(prior_state, like=dt),
-            keys.PRIOR_COVARIANCE: la.pack(prior_cov, like=dt),
-            keys.POSTERIOR_STATE: la.pack(posterior_state, like=dt),
-            keys.POSTERIOR_COVARIANCE: posterior_cov,
-            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
-            keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
-            keys.INNOVATION_COVARIANCE: torch.stack(innovation_covs, -3),
-            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, -1),
-            keys.INNOVATION_MASK: updates,
+            **schema_outputs(la.pack(prior_state, like=dt), la.pack(prior_cov, like=dt), la.pack(posterior_state, like=dt),
+                             la.pack(posterior_cov, like=dt), residuals, innovation_covs, log_likelihoods, updates),
             keys.IMM_PRIOR_PROBABILITIES: c_bar,
             keys.IMM_PROBABILITIES: probabilities,
             keys.IMM_STATE: la.pack(states, like=probabilities),

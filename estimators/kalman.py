@@ -88,6 +88,23 @@ def update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tenso
     }
 
 
+def schema_outputs(prior_state, prior_cov, posterior_state, posterior_cov, residuals, innovation_covs,
+                   log_likelihoods, updates) -> dict:
+    """The shared output keys of a Gaussian filter that knows its whole covariance; the
+    per-update lists (one tensor per point) are stacked along the point axis."""
+    return {
+        keys.PRIOR_STATE: prior_state,
+        keys.PRIOR_COVARIANCE: prior_cov,
+        keys.POSTERIOR_STATE: posterior_state,
+        keys.POSTERIOR_COVARIANCE: posterior_cov,
+        keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
+        keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
+        keys.INNOVATION_COVARIANCE: torch.stack(innovation_covs, -3),
+        keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, -1),
+        keys.INNOVATION_MASK: updates,
+    }
+
+
 def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Start a track from its first real point: ``x = (z, 0, 0)``, ``P = diag(R, σ_a² I₂)``.
 
@@ -182,15 +199,5 @@ class KalmanFilter(Estimator):
             residuals.append(la.pack(out["residual"], like=dt))
             covariances.append(la.pack(out["innovation_covariance"], like=dt))
             log_likelihoods.append(out["log_likelihood"])
-        posterior_cov = la.pack(P, like=dt)
-        return {
-            keys.PRIOR_STATE: prior_state,
-            keys.PRIOR_COVARIANCE: prior_cov,
-            keys.POSTERIOR_STATE: la.pack(x, like=dt),
-            keys.POSTERIOR_COVARIANCE: posterior_cov,
-            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(posterior_cov, dtype=torch.bool),
-            keys.INNOVATION_RESIDUAL: torch.stack(residuals, -2),
-            keys.INNOVATION_COVARIANCE: torch.stack(covariances, -3),
-            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, -1),
-            keys.INNOVATION_MASK: updates,
-        }
+        return schema_outputs(prior_state, prior_cov, la.pack(x, like=dt), la.pack(P, like=dt),
+                              residuals, covariances, log_likelihoods, updates)
