@@ -78,8 +78,15 @@ def _say(message: str) -> None:
     print(f"[study {time.strftime('%H:%M:%S')}] {message}", flush=True)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def manifest_hash(manifest: dict) -> str:
+    """sha256 of the data manifest's content with its file paths left out, so the same data
+    converted into another folder hashes the same."""
+    content = {k: v for k, v in manifest.items() if k not in ("source", "mounting_source")}
+    parameters = dict(content.get("parameters", {}))
+    if "noise_source" in parameters:
+        parameters["noise_source"] = Path(str(parameters["noise_source"])).name
+    content["parameters"] = parameters
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
 def _versions() -> dict[str, str]:
@@ -168,7 +175,7 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
         "preset": preset,
         "seed": seed,
         "data": {"synthetic": data is None, "source": str(manifest["source"]) if data else f"simulated '{config.simulation}'",
-                 "manifest_sha256": _sha256(clusters / "manifest.json"),
+                 "manifest_sha256": manifest_hash(manifest),
                  "windows": {s: v["windows"] for s, v in manifest["splits"].items()}},
         "config": {"study": asdict(config), "estimators": described,
                    "trained": trained},
