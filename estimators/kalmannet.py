@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as nnf
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Unbounded
+from torchrl.data import Unbounded
 
 from estimators import keys
 from estimators.base import Estimator
@@ -230,8 +230,7 @@ class KalmanNet(Estimator):
             return Unbounded(shape=(*b, *shape), dtype=dtype, device=device)
 
         def flag(*shape):
-            # torchrl's Binary wants n = 0 for a scalar (shape ()) flag.
-            return Binary(n=(b + shape)[-1] if b + shape else 0, shape=(*b, *shape), dtype=torch.bool, device=device)
+            return keys.binary_spec((*b, *shape), device)
 
         return {
             keys.KALMANNET_HIDDEN_Q: real(M * M),
@@ -249,7 +248,7 @@ class KalmanNet(Estimator):
         spec = super().output_spec(batch_shape, n_points, dtype, device)
         b = tuple(batch_shape)
         spec[keys.KALMANNET_GAIN] = Unbounded(shape=(*b, n_points, M, N), dtype=dtype, device=device)
-        spec[keys.KALMANNET_INNOVATION_VALID] = Binary(n=n_points, shape=(*b, n_points), dtype=torch.bool, device=device)
+        spec[keys.KALMANNET_INNOVATION_VALID] = keys.binary_spec((*b, n_points), device)
         return spec
 
     def _check_dtype(self, z: Tensor) -> None:

@@ -103,13 +103,15 @@ COMMON_OUTPUT_KEYS = (
 )
 
 
-def _unbounded(shape: Sequence[int], dtype, device) -> Unbounded:
+def unbounded_spec(shape: Sequence[int], dtype, device) -> Unbounded:
+    """A real-valued leaf spec of exactly ``shape``."""
     return Unbounded(shape=torch.Size(shape), dtype=dtype, device=device)
 
 
-def _binary(shape: Sequence[int], device) -> Binary:
+def binary_spec(shape: Sequence[int], device) -> Binary:
+    """A bool leaf spec of exactly ``shape`` (torchrl wants n = 0 for a scalar flag)."""
     shape = torch.Size(shape)
-    return Binary(n=shape[-1] if len(shape) else 1, shape=shape, dtype=torch.bool, device=device)
+    return Binary(n=shape[-1] if len(shape) else 0, shape=shape, dtype=torch.bool, device=device)
 
 
 def step_input_spec(
@@ -122,11 +124,11 @@ def step_input_spec(
     b = tuple(batch_shape)
     return Composite(
         {
-            MEASUREMENT_Z: _unbounded((*b, n_points, MEASUREMENT_DIM), dtype, device),
-            MEASUREMENT_R: _unbounded((*b, n_points, MEASUREMENT_DIM, MEASUREMENT_DIM), dtype, device),
-            MEASUREMENT_MASK: _binary((*b, n_points), device),
-            DT: _unbounded(b, dtype, device),
-            IS_INIT: _binary((*b, 1), device),
+            MEASUREMENT_Z: unbounded_spec((*b, n_points, MEASUREMENT_DIM), dtype, device),
+            MEASUREMENT_R: unbounded_spec((*b, n_points, MEASUREMENT_DIM, MEASUREMENT_DIM), dtype, device),
+            MEASUREMENT_MASK: binary_spec((*b, n_points), device),
+            DT: unbounded_spec(b, dtype, device),
+            IS_INIT: binary_spec((*b, 1), device),
         },
         shape=torch.Size(b),
         device=device,
@@ -152,15 +154,15 @@ def output_spec(
     b = tuple(batch_shape)
     n, m = MEASUREMENT_DIM, STATE_DIM
     leaves = {
-        PRIOR_STATE: _unbounded((*b, m), dtype, device),
-        PRIOR_COVARIANCE: _unbounded((*b, m, m), dtype, device),
-        POSTERIOR_STATE: _unbounded((*b, m), dtype, device),
-        POSTERIOR_COVARIANCE: _unbounded((*b, m, m), dtype, device),
-        POSTERIOR_COVARIANCE_KNOWN: _binary((*b, m, m), device),
-        INNOVATION_RESIDUAL: _unbounded((*b, n_points, n), dtype, device),
-        INNOVATION_COVARIANCE: _unbounded((*b, n_points, n, n), dtype, device),
-        INNOVATION_LOG_LIKELIHOOD: _unbounded((*b, n_points), dtype, device),
-        INNOVATION_MASK: _binary((*b, n_points), device),
+        PRIOR_STATE: unbounded_spec((*b, m), dtype, device),
+        PRIOR_COVARIANCE: unbounded_spec((*b, m, m), dtype, device),
+        POSTERIOR_STATE: unbounded_spec((*b, m), dtype, device),
+        POSTERIOR_COVARIANCE: unbounded_spec((*b, m, m), dtype, device),
+        POSTERIOR_COVARIANCE_KNOWN: binary_spec((*b, m, m), device),
+        INNOVATION_RESIDUAL: unbounded_spec((*b, n_points, n), dtype, device),
+        INNOVATION_COVARIANCE: unbounded_spec((*b, n_points, n, n), dtype, device),
+        INNOVATION_LOG_LIKELIHOOD: unbounded_spec((*b, n_points), dtype, device),
+        INNOVATION_MASK: binary_spec((*b, n_points), device),
     }
     leaves.update(dict(state or {}))
     return Composite(leaves, shape=torch.Size(b), device=device)

@@ -58,3 +58,10 @@ def test_runs_on_cuda(estimator):
     assert out[keys.POSTERIOR_STATE].device.type == "cuda"
     cpu = rollout(estimator.to("cpu"), seq.to("cpu"))
     torch.testing.assert_close(out[keys.POSTERIOR_STATE].cpu(), cpu[keys.POSTERIOR_STATE], rtol=1e-3, atol=1e-3)
+
+
+def test_scalar_flag_spec_is_accepted_by_torchrl():
+    # A per-track flag with no batch dims is a scalar bool; torchrl's Binary wants n = 0 there.
+    spec = keys.binary_spec((), None)
+    assert spec.is_in(torch.tensor(True))
+    assert keys.binary_spec((3, 2), None).shape == (3, 2)
