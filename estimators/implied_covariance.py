@@ -37,15 +37,12 @@ import torch
 from torch import Tensor
 
 from estimators import keys
+from estimators.linalg import symmetrise
 
 N_OBS = keys.MEASUREMENT_DIM
 N_STATE = keys.STATE_DIM
 UNKNOWN = math.nan  # the value of every entry an estimator cannot know
 LOG_2PI = math.log(2 * math.pi)
-
-
-def _symmetrise(matrix: Tensor) -> Tensor:
-    return 0.5 * (matrix + matrix.mT)
 
 
 def cholesky_checked(matrix: Tensor) -> tuple[Tensor, Tensor]:
@@ -99,12 +96,12 @@ def implied_covariance(gain: Tensor, R: Tensor) -> ImpliedCovariance:
     eye = torch.eye(N_OBS, dtype=gain.dtype, device=gain.device)
     solved = torch.linalg.solve_ex(eye - observed_gain, R)
     invertible = solved.info == 0
-    innovation_covariance = _symmetrise(torch.where(invertible[..., None, None], solved.result, math.nan))
+    innovation_covariance = symmetrise(torch.where(invertible[..., None, None], solved.result, math.nan))
     innovation_cholesky, innovation_valid = cholesky_checked(innovation_covariance)
-    posterior_observed = _symmetrise(observed_gain @ R)
+    posterior_observed = symmetrise(observed_gain @ R)
     return ImpliedCovariance(
         innovation_covariance=innovation_covariance,
-        prior_observed=_symmetrise(innovation_covariance - R),
+        prior_observed=symmetrise(innovation_covariance - R),
         prior_cross=acceleration_gain @ innovation_covariance,
         posterior_observed=posterior_observed,
         posterior_cross=acceleration_gain @ R,

@@ -22,10 +22,6 @@ N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
 
 
-def symmetrise(matrix: Tensor) -> Tensor:
-    return 0.5 * (matrix + matrix.mT)
-
-
 def predict_entries(state: la.Vector, covariance: la.Matrix, transition: la.Matrix, process_noise: la.Matrix):
     """``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q`` on entries (exactly symmetric)."""
     return la.matvec(transition, state), la.madd(la.sandwich(transition, covariance), process_noise)

@@ -149,6 +149,11 @@ def cholesky_solve(L: Matrix, b: Vector) -> Vector:
     return solve_lower_transposed(L, solve_lower(L, b))
 
 
+def symmetrise(matrix: Tensor) -> Tensor:
+    """``(M + Mᵀ) / 2`` of a dense ``[*B, n, n]`` tensor."""
+    return 0.5 * (matrix + matrix.mT)
+
+
 def where(condition: Tensor, a, b):
     """Entrywise ``torch.where`` over a vector or matrix (nested lists)."""
     if isinstance(a, list):

@@ -14,7 +14,6 @@ from torch import Tensor
 from torchrl.data import Unbounded
 
 from estimators import keys
-from estimators import linalg as la
 from estimators.kalman import KalmanFilter
 from estimators.motion import ConstantVelocity
 

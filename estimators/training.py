@@ -31,7 +31,6 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from estimators import keys
 from estimators.base import Estimator
 from estimators.rollout import rollout
 

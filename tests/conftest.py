@@ -1,4 +1,4 @@
-"""Shared fixtures: one smoke simulation and its conversion per test session."""
+"""Shared fixtures: one smoke simulation and its conversion per test session (data, recipes)."""
 
 from __future__ import annotations
 
