@@ -99,8 +99,8 @@ class EstimationMetrics(Metric):
         super().__init__(**kwargs)
         self.probability = probability
         self.keep_traces = keep_traces
-        self.nees_interval = chi2_interval(4, probability)
-        self.nis_interval = chi2_interval(4, probability)
+        # NEES and NIS are both on the 4-D position+velocity block: one interval serves both.
+        self.interval = chi2_interval(4, probability)
         f64 = torch.float64
         zeros6 = torch.zeros(6, dtype=f64)
         self.add_state("component_count", zeros6.clone(), dist_reduce_fx="sum")
@@ -147,7 +147,7 @@ class EstimationMetrics(Metric):
         nees, log_volume, positive = mahalanobis(error[..., PV], covariance)
         volume_valid = step_mask & block_known
         nees_valid = volume_valid & target_known[..., PV].all(-1)
-        self._accumulate("nees", nees, nees_valid & positive, (nees_valid & ~positive).sum(), self.nees_interval)
+        self._accumulate("nees", nees, nees_valid & positive, (nees_valid & ~positive).sum(), self.interval)
         self._accumulate("volume", log_volume, volume_valid & positive, (volume_valid & ~positive).sum(), None)
 
         # NIS over the updates that happened.
@@ -156,7 +156,7 @@ class EstimationMetrics(Metric):
         updated = td.get(keys.INNOVATION_MASK).bool() & step_mask[..., None]
         eye4 = torch.eye(4, dtype=f64, device=td.device)
         nis, _, nis_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
-        self._accumulate("nis", nis, updated & nis_positive, (updated & ~nis_positive).sum(), self.nis_interval)
+        self._accumulate("nis", nis, updated & nis_positive, (updated & ~nis_positive).sum(), self.interval)
 
         if self.keep_traces:
             nan = float("nan")

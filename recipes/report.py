@@ -28,7 +28,8 @@ COMPONENTS = keys.STATE_NAMES
 @torch.no_grad()
 def scene_traces(estimator, datamodule, split: str) -> dict[str, np.ndarray]:
     """Per-step arrays of one scene (in time order) for the figures."""
-    datamodule.setup("test")
+    if datamodule.manifest is None:
+        datamodule.setup("test")
     loader = datamodule._loader(split, train=False)
     parts = {k: [] for k in ("time", "truth", "estimate", "cluster_mean", "log_volume_prior")}
     metric = EstimationMetrics(keep_traces=True)
