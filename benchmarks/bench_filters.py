@@ -1,5 +1,10 @@
 """Kalman filter and 4-model IMM throughput (track-steps/s) beside filterpy, with peak memory.
 
+Two implementations of kalmanbench's step are measured: ``native``, the fused CPU kernel
+(estimators/kernels/filters.cpp, what an estimator runs on the CPU when no gradient is
+needed), and ``torch``, the differentiable reference (``native=False``; ``--compile``
+runs it through torch.compile).
+
 Each configuration runs in a fresh subprocess so that its peak resident memory is its own.
 Tracks are filtered scan by scan (one ``forward`` per step, state carried, outputs not
 kept), as a tracking pipeline runs them; the peers' loops keep nothing either.
@@ -8,6 +13,7 @@ subset of the same tracks and quoted per track-step.
 
     python benchmarks/bench_filters.py                 # N = 1k, 10k, 100k; f32 and f64
     python benchmarks/bench_filters.py --sizes 1000 --json out.json
+    python benchmarks/bench_filters.py --impls torch --compile --sizes 10000 100000
 
 Prints a table and writes JSON (default benchmarks/results/filters.json).
 """
@@ -29,10 +35,10 @@ STEPS = 100
 N_POINTS = 1  # one 4-D point per step, the peers' setting (DESIGN.md "Speed")
 
 
-def make_estimator(name: str, dtype: torch.dtype, compile: bool):
+def make_estimator(name: str, dtype: torch.dtype, compile: bool, native: bool):
     from estimators import IMM, KalmanFilter
 
-    estimator = (KalmanFilter if name == "kf" else IMM)(validate=False, compile=compile)
+    estimator = (KalmanFilter if name == "kf" else IMM)(validate=False, compile=compile, native=native)
     return estimator.to(dtype)
 
 
@@ -46,7 +52,7 @@ def scan_by_scan(estimator, steps: list) -> None:
         carried = estimator(step).select(*estimator.state_keys)
 
 
-def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: bool) -> dict:
+def run_ours(name: str, impl: str, n_tracks: int, dtype_name: str, repeats: int, compile: bool) -> dict:
     from estimators import keys
     from estimators.testing import random_sequence
 
@@ -58,7 +64,12 @@ def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: b
     tiles = -(-n_tracks // made)
     steps = [torch.cat([seq[:, t].select(*keys.STEP_INPUT_KEYS)] * tiles)[:n_tracks].contiguous() for t in range(STEPS)]
     del seq
-    estimator = make_estimator(name, dtype, compile)
+    estimator = make_estimator(name, dtype, compile, native=impl == "native")
+    if impl == "native":
+        from estimators import native
+
+        if not native.available():  # else the torch path would run and be reported as native
+            raise SystemExit("the native kernel is unavailable here (see the warning above)")
     with torch.no_grad():
         scan_by_scan(estimator, steps[:3])  # warm-up (and, with --compile, the compilation)
         times = []
@@ -68,7 +79,7 @@ def run_ours(name: str, n_tracks: int, dtype_name: str, repeats: int, compile: b
             times.append(time.perf_counter() - start)
     best = min(times)
     return {
-        "impl": "kalmanbench",
+        "impl": impl,
         "filter": name,
         "dtype": dtype_name,
         "n_tracks": n_tracks,
@@ -127,7 +138,7 @@ def child(args) -> None:
     if args.impl == "filterpy":
         result = run_filterpy(args.filter, args.n_tracks)
     else:
-        result = run_ours(args.filter, args.n_tracks, args.dtype, args.repeats, args.compile)
+        result = run_ours(args.filter, args.impl, args.n_tracks, args.dtype, args.repeats, args.compile)
     print(json.dumps(result))
 
 
@@ -143,10 +154,11 @@ def main() -> None:
     parser.add_argument("--filters", nargs="+", default=["kf", "imm"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--filterpy-tracks", type=int, default=100, help="tracks filterpy loops over")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the estimators' step (compile time excluded)")
+    parser.add_argument("--impls", nargs="+", default=["native", "torch"], choices=["native", "torch"])
+    parser.add_argument("--compile", action="store_true", help="torch.compile the torch step (compile time excluded)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "filters.json")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--impl", default="ours", help=argparse.SUPPRESS)
+    parser.add_argument("--impl", default="native", help=argparse.SUPPRESS)
     parser.add_argument("--filter", default="kf", help=argparse.SUPPRESS)
     parser.add_argument("--n-tracks", type=int, default=1000, help=argparse.SUPPRESS)
     parser.add_argument("--dtype", default="float32", help=argparse.SUPPRESS)
@@ -156,22 +168,33 @@ def main() -> None:
 
     results = []
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
-    print(f"{'filter':6} {'impl':12} {'dtype':8} {'N':>7} {'track-steps/s':>14} {'x filterpy':>11} {'peak RSS MB':>12}")
+    print(f"{'filter':6} {'impl':14} {'dtype':8} {'N':>7} {'track-steps/s':>14} {'x filterpy':>11} {'peak RSS MB':>12}")
     for name in args.filters:
         reference = spawn("--impl", "filterpy", "--filter", name, "--n-tracks", str(args.filterpy_tracks))
         results.append(reference)
-        print(f"{name:6} {'filterpy':12} {'float64':8} {'(loop)':>7} {reference['track_steps_per_s']:14,.0f} {1.0:11.1f} {'':>12}")
-        for dtype in args.dtypes:
-            for n in args.sizes:
-                r = spawn("--filter", name, "--n-tracks", str(n), "--dtype", dtype, "--repeats", str(args.repeats),
-                          *(["--compile"] if args.compile else []))
-                r["compiled"] = args.compile
-                r["ratio_vs_filterpy"] = r["track_steps_per_s"] / reference["track_steps_per_s"]
-                results.append(r)
-                print(f"{name:6} {'kalmanbench':12} {dtype:8} {n:7d} {r['track_steps_per_s']:14,.0f} "
-                      f"{r['ratio_vs_filterpy']:11.1f} {r['peak_rss_mb']:12.0f}")
+        print(f"{name:6} {'filterpy':14} {'float64':8} {'(loop)':>7} {reference['track_steps_per_s']:14,.0f} {1.0:11.1f} {'':>12}")
+        for impl in args.impls:
+            compiled = args.compile and impl == "torch"
+            label = impl + ("+compile" if compiled else "")
+            for dtype in args.dtypes:
+                for n in args.sizes:
+                    r = spawn("--impl", impl, "--filter", name, "--n-tracks", str(n), "--dtype", dtype,
+                              "--repeats", str(args.repeats), *(["--compile"] if compiled else []))
+                    r["compiled"] = compiled
+                    r["ratio_vs_filterpy"] = r["track_steps_per_s"] / reference["track_steps_per_s"]
+                    results.append(r)
+                    print(f"{name:6} {label:14} {dtype:8} {n:7d} {r['track_steps_per_s']:14,.0f} "
+                          f"{r['ratio_vs_filterpy']:11.1f} {r['peak_rss_mb']:12.0f}")
+    targets = []
+    for name, target in (("kf", 5e6), ("imm", 1e6)):  # the issue's: float32 at N = 100k, native
+        hit = [r for r in results if r["filter"] == name and r["impl"] == "native" and r["dtype"] == "float32" and r["n_tracks"] == 100_000]
+        if hit:
+            rate = hit[0]["track_steps_per_s"]
+            targets.append({"filter": name, "target": target, "reached": rate, "met": rate >= target})
+            print(f"target {name} float32 N=100k: {rate:,.0f} track-steps/s against {target:,.0f}: {'met' if rate >= target else 'NOT met'}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"torch": torch.__version__, "threads": torch.get_num_threads(), "steps": STEPS, "results": results}
+    payload = {"torch": torch.__version__, "threads": torch.get_num_threads(), "steps": STEPS, "results": results,
+               "targets": targets}
     tmp = args.json.with_suffix(".tmp")
     tmp.write_text(json.dumps(payload, indent=2))
     tmp.replace(args.json)

@@ -34,8 +34,12 @@ class Estimator(TensorDictModuleBase):
             the recomputed posterior is well conditioned again. Costs one 6x6 Cholesky per
             step when nothing fails.
         compile: run :meth:`step` through ``torch.compile`` (fuses the unrolled small-matrix
-            algebra into one loop over the tracks; the first call of each shape compiles, which
-            takes seconds). Falls back to eager, with a warning, where compilation fails.
+            algebra; the first call of each shape compiles, which takes seconds). Falls back
+            to eager, with a warning, where compilation fails. Applies where the native kernel
+            does not (CUDA, training).
+        native: use the fused CPU kernel of :mod:`estimators.native` where it applies (CPU,
+            no gradient needed, a supported estimator); otherwise, and with ``native=False``,
+            the torch step runs. Both give the same numbers up to rounding.
 
     Subclasses set ``state_keys`` (the outputs the next step reads back),
     ``extra_out_keys`` (their own outputs beyond the shared ones) and, rarely,
@@ -50,11 +54,13 @@ class Estimator(TensorDictModuleBase):
     # The covariances ([*B, ..., n, n]) that must be factorable, else float64_fallback redoes the step.
     factorable_keys: tuple = (keys.POSTERIOR_COVARIANCE,)
 
-    def __init__(self, validate: bool = True, float64_fallback: bool = True, compile: bool = False) -> None:
+    def __init__(self, validate: bool = True, float64_fallback: bool = True, compile: bool = False,
+                 native: bool = True) -> None:
         super().__init__()
         self.validate = validate
         self.float64_fallback = float64_fallback
         self.compile = compile
+        self.native = native
         self._compiled_step = None
         self.in_keys = [*keys.STEP_INPUT_KEYS, *self.extra_in_keys, *self.state_keys]
         out = [*keys.COMMON_OUTPUT_KEYS]
@@ -85,6 +91,11 @@ class Estimator(TensorDictModuleBase):
             A dict from nested key to tensor: every key of ``out_keys``.
         """
         raise NotImplementedError
+
+    def native_step(self, inputs: tuple, state: dict) -> dict | None:
+        """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does
+        not apply; estimators without a kernel keep this default."""
+        return None
 
     def state_spec(self, batch_shape: Sequence[int], dtype, device) -> dict:
         """Leaf specs of this estimator's own outputs beyond the shared ones."""
@@ -126,9 +137,11 @@ class Estimator(TensorDictModuleBase):
             tensordict.get(keys.DT),
             tensordict.get(keys.IS_INIT)[..., 0],
         )
-        outputs = self._run_step(inputs, state)
-        if self.float64_fallback and inputs[0].dtype != torch.float64:
-            outputs = self._recompute_unfactorable(inputs, state, outputs)
+        outputs = self.native_step(inputs, state) if self.native else None
+        if outputs is None:
+            outputs = self._run_step(inputs, state)
+            if self.float64_fallback and inputs[0].dtype != torch.float64:
+                outputs = self._recompute_unfactorable(inputs, state, outputs)
         for key, value in outputs.items():
             tensordict.set(key, value)
         return tensordict

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 from torchrl.data import Unbounded
 
-from estimators import keys
+from estimators import keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.kalman import initial_estimate, predict_entries, schema_outputs, update_entries
@@ -76,7 +76,7 @@ class IMM(Estimator):
             softmax of logits keeps it a Markov matrix).
         initial_acceleration_std: prior acceleration std at a track's start (m/s²).
         validate: check each step's inputs.
-        float64_fallback, compile: see :class:`~estimators.base.Estimator`.
+        float64_fallback, compile, native: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> from estimators import IMM, rollout
@@ -100,8 +100,9 @@ class IMM(Estimator):
         validate: bool = True,
         float64_fallback: bool = True,
         compile: bool = False,
+        native: bool = True,
     ) -> None:
-        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile)
+        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile, native=native)
         self.models = nn.ModuleList(models if models is not None else default_models())
         r = len(self.models)
         if r == 0:
@@ -153,6 +154,14 @@ class IMM(Estimator):
         states = [over_models([x[d] for x, _ in per_model]) for d in range(6)]
         covs = [[over_models([P[d][e] for _, P in per_model]) for e in range(6)] for d in range(6)]
         return predicted, states, covs
+
+    def native_step(self, inputs, state):
+        if type(self) is not IMM or not native.applicable(
+                [*inputs, *state.values()], list(self.models), parameters=(self.transition_logits,)):
+            return None
+        fallback = self.float64_fallback and inputs[0].dtype != torch.float64
+        return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, fallback, state,
+                               transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def step(self, z, R, mask, dt, is_init, state):
         r = len(self.models)

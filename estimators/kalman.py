@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import keys
+from estimators import keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.motion import ConstantAcceleration, MotionModel
@@ -136,7 +136,7 @@ class KalmanFilter(Estimator):
         motion: the motion model (default: :class:`~estimators.motion.ConstantAcceleration`).
         initial_acceleration_std: prior std of the acceleration at a track's start (m/s²).
         validate: check each step's inputs.
-        float64_fallback, compile: see :class:`~estimators.base.Estimator`.
+        float64_fallback, compile, native: see :class:`~estimators.base.Estimator`.
 
     Example:
         >>> import torch
@@ -162,8 +162,9 @@ class KalmanFilter(Estimator):
         validate: bool = True,
         float64_fallback: bool = True,
         compile: bool = False,
+        native: bool = True,
     ) -> None:
-        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile)
+        super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile, native=native)
         self.motion = motion if motion is not None else ConstantAcceleration()
         if not initial_acceleration_std > 0:
             raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
@@ -179,6 +180,13 @@ class KalmanFilter(Estimator):
         return predict_entries(
             la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
             self.motion.transition_entries(dt), self.motion.process_noise_entries(dt))
+
+    def native_step(self, inputs, state):
+        # Subclasses change the equations (the oracle's known input): they keep the torch path.
+        if type(self) is not KalmanFilter or not native.applicable([*inputs, *state.values()], [self.motion]):
+            return None
+        fallback = self.float64_fallback and inputs[0].dtype != torch.float64
+        return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, fallback, state)
 
     def step(self, z, R, mask, dt, is_init, state):
         x, P, used = self.initial_entries(z, R, mask, state)

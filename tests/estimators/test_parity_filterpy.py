@@ -17,6 +17,8 @@ from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity
 from estimators.testing import random_sequence
 
 ACC_STD = 3.0  # the estimators' default initial acceleration std
+# Both implementations of the step: the fused CPU kernel and the torch reference.
+PATHS = pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
 
 
 def _stacked(seq, b, t):
@@ -65,10 +67,11 @@ def _sequence(seed):
     return random_sequence(batch=6, steps=25, n_points=3, dtype=torch.float64, seed=seed, missed_probability=0.0)
 
 
+@PATHS
 @pytest.mark.parametrize("motion", [ConstantAcceleration(0.7), ConstantVelocity(0.9), ConstantTurn(0.4, 0.6)], ids=["CA", "CV", "CT"])
-def test_kalman_filter_matches_filterpy(motion):
+def test_kalman_filter_matches_filterpy(motion, native):
     seq = _sequence(seed=1)
-    ours = rollout(KalmanFilter(motion=motion.double()), seq)
+    ours = rollout(KalmanFilter(motion=motion.double(), native=native), seq)
     dt = seq[keys.DT].numpy()
     for b in range(seq.batch_size[0]):
         x, P, first = _initial(seq, b)
@@ -91,7 +94,8 @@ def test_kalman_filter_matches_filterpy(motion):
                 assert total == pytest.approx(f.log_likelihood, abs=1e-9)
 
 
-def test_imm_matches_filterpy():
+@PATHS
+def test_imm_matches_filterpy(native):
     seq = _sequence(seed=2)
     # Step 0 holds one point only: filterpy applies c̄ = μ₀M in the update of the first
     # step, whereas a track's start has no transition yet. With one point there is no
@@ -103,7 +107,7 @@ def test_imm_matches_filterpy():
     transition = g.uniform(0.05, 1.0, (4, 4)) + 6 * np.eye(4)
     transition /= transition.sum(1, keepdims=True)
     initial = np.array([0.1, 0.2, 0.3, 0.4])
-    imm = IMM(models=models, transition=transition.tolist(), initial_probabilities=initial.tolist()).double()
+    imm = IMM(models=models, transition=transition.tolist(), initial_probabilities=initial.tolist(), native=native).double()
     ours = rollout(imm, seq)
     dt = seq[keys.DT].numpy()
     for b in range(seq.batch_size[0]):

@@ -9,11 +9,15 @@ from tensordict import TensorDict
 from estimators import IMM, KalmanFilter, keys, rollout
 
 
+PATHS = pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
+
+
+@PATHS
 @pytest.mark.parametrize("make", [KalmanFilter, IMM], ids=["KalmanFilter", "IMM"])
-def test_float32_stays_positive_definite(make):
+def test_float32_stays_positive_definite(make, native):
     torch.manual_seed(0)
     batch, steps, n_points = 16, 10_000, 2
-    estimator = make(validate=False)
+    estimator = make(validate=False, native=native)
     R = 1e-6 * torch.diag(torch.tensor([1.0, 2.0, 0.5, 3.0])).expand(batch, n_points, 4, 4).contiguous()
     state = {keys.POSTERIOR_STATE: torch.zeros(batch, 6), keys.POSTERIOR_COVARIANCE: 1e4 * torch.eye(6).expand(batch, 6, 6)}
     if make is IMM:
@@ -44,13 +48,14 @@ def test_float32_stays_positive_definite(make):
     assert error < 1e-2
 
 
-def test_imm_float32_keeps_every_model_factorable_on_a_recorded_window():
+@PATHS
+def test_imm_float32_keeps_every_model_factorable_on_a_recorded_window(native):
     """A converted window (3 points sharing a radial-only velocity: tangential std ~30 m/s,
     radial ~0.45) once made the CA model's float32 covariance indefinite (eigenvalue -6)
     and the next step NaN, while the combined posterior stayed factorable. The fallback now
     checks every model's covariance."""
     stored = torch.load(Path(__file__).parent / "data" / "imm_float32_window.pt")
     window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[1, 3])
-    out = rollout(IMM(), window)
+    out = rollout(IMM(native=native), window)
     assert torch.isfinite(out[keys.POSTERIOR_STATE]).all()
     assert (torch.linalg.cholesky_ex(out[keys.IMM_COVARIANCE]).info == 0).all()

@@ -1,0 +1,156 @@
+"""The fused CPU kernel (estimators.native) against the torch reference, and when it runs."""
+
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, keys, native, rollout
+from estimators.linalg import is_positive_definite
+from estimators.testing import random_sequence
+
+ESTIMATORS = {
+    "KalmanFilter-CA": lambda **kw: KalmanFilter(**kw),
+    "KalmanFilter-CT": lambda **kw: KalmanFilter(motion=ConstantTurn(0.6, noise_std=0.8), **kw),
+    "KalmanFilter-CV": lambda **kw: KalmanFilter(motion=ConstantVelocity(1.3), initial_acceleration_std=0.5, **kw),
+    "IMM-default": lambda **kw: IMM(**kw),
+    "IMM-three": lambda **kw: IMM(models=[ConstantVelocity(0.3), ConstantTurn(0.0, 0.4), ConstantAcceleration(2.0)],
+                                  transition=[[0.8, 0.15, 0.05], [0.1, 0.7, 0.2], [0.0, 0.3, 0.7]],
+                                  initial_probabilities=[0.5, 0.0, 0.5], **kw),
+}
+TOLERANCE = {torch.float64: dict(rtol=1e-9, atol=1e-9), torch.float32: dict(rtol=2e-3, atol=2e-3)}
+
+
+def test_kernel_builds_here():
+    """CI has a compiler: a build failure must show up, not pass as the torch path."""
+    assert native.available()
+
+
+def _sequence(dtype):
+    seq = random_sequence(batch=2 * 19, steps=24, n_points=3, dtype=dtype, seed=3, missed_probability=0.2)
+    seq[keys.IS_INIT][::5, 11] = True  # resets mid-sequence
+    return seq.reshape(2, 19, 24)  # a 2-D batch
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("name", list(ESTIMATORS), ids=list(ESTIMATORS))
+def test_native_equals_torch_on_every_output(name, dtype):
+    seq = _sequence(dtype)
+    with torch.no_grad():
+        reference = rollout(ESTIMATORS[name](native=False).to(dtype), seq)
+        fused = rollout(ESTIMATORS[name](native=True).to(dtype), seq)
+    assert set(fused.keys(True, True)) == set(reference.keys(True, True))
+    for key in reference.keys(True, True):
+        if reference[key].is_floating_point():
+            torch.testing.assert_close(fused[key], reference[key], **TOLERANCE[dtype], msg=lambda m: f"{key}: {m}")
+        else:
+            assert torch.equal(fused[key], reference[key]), key
+
+
+@pytest.fixture
+def spy(monkeypatch):
+    calls = []
+    original = native.run_step
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(native, "run_step", counting)
+    return calls
+
+
+def test_gradients_take_the_torch_path(spy):
+    seq = random_sequence(batch=3, steps=4, n_points=2)
+    learnable = KalmanFilter(motion=ConstantAcceleration(1.0, learnable=True))
+    out = rollout(learnable, seq)
+    assert not spy and out[keys.POSTERIOR_STATE].requires_grad
+    out[keys.POSTERIOR_STATE].sum().backward()
+    assert learnable.motion.log_noise_std.grad is not None
+    with torch.no_grad():
+        rollout(learnable, seq)
+    assert len(spy) == 4  # no gradient wanted: the kernel, once per step
+
+
+@pytest.mark.parametrize("estimator", [
+    KalmanFilter(native=False),
+    OracleFilter(),  # a subclass: other equations
+    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {})()),  # a motion model the kernel does not know
+    IMM(models=[ConstantVelocity() for _ in range(9)]),  # more models than the kernel holds
+], ids=["switched-off", "subclass", "custom-motion", "nine-models"])
+def test_kernel_is_not_used_where_it_does_not_apply(estimator, spy):
+    with torch.no_grad():
+        rollout(estimator, random_sequence(batch=2, steps=3, n_points=1))
+    assert not spy
+
+
+def test_float32_fallback_repairs_what_float32_cannot_represent():
+    """A diffuse, correlated prior (P0 ~ 1e4) meeting precise correlated points (R ~ 1e-8 to
+    1e-4): for about 1% of such tracks float32's posterior is not factorable; the kernel
+    recomputes those in float64 and casts back, as the torch path does."""
+    g = torch.Generator().manual_seed(0)
+    batch = 2000
+    A, B = torch.randn(batch, 2, 4, 4, generator=g), torch.randn(batch, 6, 6, generator=g)
+    R = 10 ** (-8 + 4 * torch.rand(batch, 1, 1, 1, generator=g)) * (A @ A.mT + 0.01 * torch.eye(4))
+    inputs = (1e-3 * torch.randn(batch, 2, 4, generator=g), R, torch.ones(batch, 2, dtype=torch.bool),
+              torch.full((batch,), 0.07), torch.zeros(batch, dtype=torch.bool))
+    previous = {keys.POSTERIOR_STATE: torch.zeros(batch, 6), keys.POSTERIOR_COVARIANCE: 1e4 * (B @ B.mT / 6 + 1e-3 * torch.eye(6))}
+
+    def step(fallback, dtype=torch.float32):
+        cast = lambda t: t.to(dtype) if t.is_floating_point() else t
+        return native.run_step([ConstantAcceleration()], *map(cast, inputs), 9.0, fallback,
+                               {k: cast(v) for k, v in previous.items()})
+
+    broken = ~is_positive_definite(step(fallback=False)[keys.POSTERIOR_COVARIANCE])
+    assert 5 < broken.sum() < 100  # the case is real, and rare
+    repaired, exact = step(fallback=True), step(fallback=False, dtype=torch.float64)
+    assert is_positive_definite(repaired[keys.POSTERIOR_COVARIANCE]).all()
+    torch.testing.assert_close(repaired[keys.POSTERIOR_COVARIANCE][broken].double(), exact[keys.POSTERIOR_COVARIANCE][broken],
+                               rtol=1e-5, atol=1e-9)
+
+
+def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy):
+    broken = tmp_path / "filters.cpp"
+    broken.write_text("this is not C++\n")
+    monkeypatch.setattr(native, "SOURCE", broken)
+    monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path / "cache"))
+    native._library.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="native kernels unavailable"):
+            assert not native.available()
+        seq = random_sequence(batch=2, steps=3, n_points=2, dtype=torch.float64)
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("error")
+            out = rollout(KalmanFilter().double(), seq)
+            reference = rollout(KalmanFilter(native=False).double(), seq)
+        assert not spy
+        torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=0, atol=0)
+        assert not list((tmp_path / "cache").glob("*.tmp")), "a failed build left a partial file"
+    finally:
+        native._library.cache_clear()
+
+
+def test_switched_off_by_environment(monkeypatch):
+    monkeypatch.setenv("KALMANBENCH_NATIVE", "0")
+    native._library.cache_clear()
+    try:
+        assert not native.available()
+    finally:
+        monkeypatch.delenv("KALMANBENCH_NATIVE")
+        native._library.cache_clear()
+    assert native.available()
+
+
+def test_one_step_forward_matches_with_state_in_the_tensordict():
+    """A perception pipeline calls forward scan by scan: state read from and written to the td."""
+    seq = random_sequence(batch=5, steps=6, n_points=2, dtype=torch.float64)
+    fused, reference = IMM().double(), IMM(native=False).double()
+    carried = TensorDict({}, batch_size=[5])
+    with torch.no_grad():
+        for t in range(6):
+            step = seq[:, t].select(*keys.STEP_INPUT_KEYS).update(carried)
+            a, b = fused(step.clone()), reference(step.clone())
+            for key in fused.out_keys:
+                torch.testing.assert_close(a[key], b[key], rtol=1e-10, atol=1e-10)
+            carried = a.select(*fused.state_keys)
