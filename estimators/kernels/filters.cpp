@@ -228,30 +228,33 @@ template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4
       L[i][j] = total * inverse;
     }
   }
+  V inverse_diagonal[4];  // multiplications instead of 4 x 13 divisions
+  for (int a = 0; a < 4; ++a) inverse_diagonal[a] = splat<V>(1) / L[a][a];
   // Row i of K = P H^T S^-1 solves S k = P[i][0:4].
   for (int i = 0; i < 6; ++i) {
     V y[4];
     for (int a = 0; a < 4; ++a) {
       V total = g.P[i][a];
       for (int k = 0; k < a; ++k) total -= L[a][k] * y[k];
-      y[a] = total / L[a][a];
+      y[a] = total * inverse_diagonal[a];
     }
     for (int a = 3; a >= 0; --a) {
       V total = y[a];
       for (int k = a + 1; k < 4; ++k) total -= L[k][a] * K[i][k];
-      K[i][a] = total / L[a][a];
+      K[i][a] = total * inverse_diagonal[a];
     }
   }
-  V residual[4], whitened[4], square = V{}, log_det = V{};
+  V residual[4], whitened[4], square = V{};
   for (int a = 0; a < 4; ++a) residual[a] = z[a] - g.x[a];
   for (int a = 0; a < 4; ++a) {
     V total = residual[a];
     for (int k = 0; k < a; ++k) total -= L[a][k] * whitened[k];
-    whitened[a] = total / L[a][a];
+    whitened[a] = total * inverse_diagonal[a];
     square += whitened[a] * whitened[a];
-    log_det += vlog(L[a][a]);
   }
-  out.log_likelihood = valid ? splat<V>(-0.5) * (square + splat<V>(2) * log_det + splat<V>(4 * kLog2Pi)) : V{};
+  // log det S = 2 sum log L_aa, two logs of pairs (a pair of float32 std's cannot underflow).
+  const V log_det = splat<V>(2) * (vlog(L[0][0] * L[1][1]) + vlog(L[2][2] * L[3][3]));
+  out.log_likelihood = valid ? splat<V>(-0.5) * (square + log_det + splat<V>(4 * kLog2Pi)) : V{};
   // (I - KH) P (I - KH)^T + K R K^T, with A = I - KH differing from I in its first 4 columns.
   V AP[6][6], KR[6][4];
   for (int i = 0; i < 6; ++i) {
@@ -442,8 +445,11 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
   store_gaussian(static_cast<IO*>(a.prior_state), static_cast<IO*>(a.prior_cov), 0, 1, b, combined);
   for (int j = 0; j < r; ++j) store(static_cast<IO*>(a.prior_prob), r, j, b, c_bar[j]);
 
-  V log_weight[kMaxModels];
-  for (int j = 0; j < r; ++j) log_weight[j] = vlog(vmax(c_bar[j], tiny));
+  V log_weight[kMaxModels], weight[kMaxModels];  // weight = exp(log_weight), kept to save exps
+  for (int j = 0; j < r; ++j) {
+    weight[j] = vmax(c_bar[j], tiny);
+    log_weight[j] = vlog(weight[j]);
+  }
   for (int64_t p = 0; p < a.points; ++p) {
     V z[4], R[4][4], used;
     for (int l = 0; l < width<V>(); ++l) used[l] = first_point[l] == p ? 1 : 0;
@@ -452,37 +458,39 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
     load_point<V, IO>(a, b, p, z, R);
     // The mixture's predictive moments for this point (for NIS and its likelihood): the
     // models' priors weighted by the current mode probabilities.
-    V weights[kMaxModels], prior_position[kMaxModels][4];
-    for (int j = 0; j < r; ++j) {
-      weights[j] = vexp(log_weight[j]);
+    V prior_position[kMaxModels][4];
+    for (int j = 0; j < r; ++j)
       for (int d = 0; d < 4; ++d) prior_position[j][d] = model[j].x[d];
-    }
     Innovation<V> innovation[kMaxModels], mixture;
     for (int j = 0; j < r; ++j) update(model[j], z, R, valid, innovation[j]);
     V predicted_z[4];
-    combine<4>(r, weights, [&](int j) { return prior_position[j]; },
+    combine<4>(r, weight, [&](int j) { return prior_position[j]; },
                [&](int j, int d, int e) { return innovation[j].covariance[d][e]; }, predicted_z, mixture.covariance);
     for (int i = 0; i < 4; ++i) mixture.residual[i] = valid ? z[i] - predicted_z[i] : V{};
-    V joint[kMaxModels], largest = splat<V>(-std::numeric_limits<S>::infinity()), sum = V{};
+    V joint[kMaxModels], scaled[kMaxModels], largest = splat<V>(-std::numeric_limits<S>::infinity()), sum = V{};
     for (int j = 0; j < r; ++j) {
       joint[j] = log_weight[j] + innovation[j].log_likelihood;
       largest = vmax(largest, joint[j]);
     }
-    for (int j = 0; j < r; ++j) sum += vexp(joint[j] - largest);
-    const V log_total = largest + vlog(sum);
+    for (int j = 0; j < r; ++j) {
+      scaled[j] = vexp(joint[j] - largest);
+      sum += scaled[j];
+    }
+    const V log_total = largest + vlog(sum), inverse_sum = splat<V>(1) / sum;
     mixture.log_likelihood = valid ? log_total : V{};
-    for (int j = 0; j < r; ++j) log_weight[j] = valid ? joint[j] - log_total : log_weight[j];
+    for (int j = 0; j < r; ++j) {
+      log_weight[j] = valid ? joint[j] - log_total : log_weight[j];
+      weight[j] = valid ? scaled[j] * inverse_sum : weight[j];
+    }
     store_innovation<V, IO>(a, b, p, mixture);
   }
-  V probabilities[kMaxModels];
   auto ok = V{} == V{};
   for (int j = 0; j < r; ++j) {
-    probabilities[j] = vexp(log_weight[j]);
-    store(static_cast<IO*>(a.prob), r, j, b, probabilities[j]);
+    store(static_cast<IO*>(a.prob), r, j, b, weight[j]);
     store_gaussian(static_cast<IO*>(a.model_state), static_cast<IO*>(a.model_cov), j, r, b, model[j]);
     ok = ok & factorable(model[j].P);
   }
-  combine_models(r, probabilities, model, combined);
+  combine_models(r, weight, model, combined);
   store_gaussian(static_cast<IO*>(a.post_state), static_cast<IO*>(a.post_cov), 0, 1, b, combined);
   ok = ok & factorable(combined.P);
   uint32_t bad = 0;
