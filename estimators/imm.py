@@ -16,7 +16,7 @@ from torchrl.data import Unbounded
 from estimators import keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
-from estimators.kalman import initial_estimate, predict_entries, schema_outputs, update_entries
+from estimators.kalman import checked_initial_acceleration_std, initial_estimate, predict_entries, schema_outputs, update_entries
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 
 # Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
@@ -115,9 +115,7 @@ class IMM(Estimator):
         # (cast where used) so a float64 run sees the configured numbers exactly.
         self.transition_logits = nn.Parameter(transition.log(), requires_grad=learnable_transition)
         self.register_buffer("initial_probabilities", initial)
-        if not initial_acceleration_std > 0:
-            raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
-        self.initial_acceleration_std = float(initial_acceleration_std)
+        self.initial_acceleration_std = checked_initial_acceleration_std(initial_acceleration_std)
 
     @property
     def transition_matrix(self) -> Tensor:
@@ -159,8 +157,7 @@ class IMM(Estimator):
         if type(self) is not IMM or not native.applicable(
                 [*inputs, *state.values()], list(self.models), parameters=(self.transition_logits,)):
             return None
-        fallback = self.float64_fallback and inputs[0].dtype != torch.float64
-        return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, fallback, state,
+        return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def step(self, z, R, mask, dt, is_init, state):

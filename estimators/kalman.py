@@ -101,6 +101,13 @@ def schema_outputs(prior_state, prior_cov, posterior_state, posterior_cov, resid
     }
 
 
+def checked_initial_acceleration_std(value: float) -> float:
+    """The prior acceleration std of a track's start, which must be positive (m/s²)."""
+    if not value > 0:
+        raise ValueError(f"initial_acceleration_std must be positive, got {value}")
+    return float(value)
+
+
 def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Start a track from its first real point: ``x = (z, 0, 0)``, ``P = diag(R, σ_a² I₂)``.
 
@@ -166,9 +173,7 @@ class KalmanFilter(Estimator):
     ) -> None:
         super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile, native=native)
         self.motion = motion if motion is not None else ConstantAcceleration()
-        if not initial_acceleration_std > 0:
-            raise ValueError(f"initial_acceleration_std must be positive, got {initial_acceleration_std}")
-        self.initial_acceleration_std = float(initial_acceleration_std)
+        self.initial_acceleration_std = checked_initial_acceleration_std(initial_acceleration_std)
 
     def initial_entries(self, z, R, mask, state) -> tuple[la.Vector, la.Matrix, Tensor]:
         """A track's start (entries) and the point it consumed; see :func:`initial_estimate`."""
@@ -185,8 +190,7 @@ class KalmanFilter(Estimator):
         # Subclasses change the equations (the oracle's known input): they keep the torch path.
         if type(self) is not KalmanFilter or not native.applicable([*inputs, *state.values()], [self.motion]):
             return None
-        fallback = self.float64_fallback and inputs[0].dtype != torch.float64
-        return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, fallback, state)
+        return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
     def step(self, z, R, mask, dt, is_init, state):
         x, P, used = self.initial_entries(z, R, mask, state)

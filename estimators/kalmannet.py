@@ -441,6 +441,7 @@ class KalmanNet(Estimator):
         last_post, prev_post, last_prior, last_z = (carry[k] for k in MEMORY_KEYS)
 
         weights, segments, feature_scale = constants if constants is not None else self._network_constants(z)
+        scale = None if self.state_scale is None else self.state_scale.to(z.dtype)
         gains, residuals = [], []
         for point in range(z.shape[-2]):
             z_point = z[:, point]
@@ -450,8 +451,8 @@ class KalmanNet(Estimator):
                 features = features / feature_scale
             gain, new_h_q, new_h_sigma, new_h_s = self.gain_network.fused_step(
                 _normalise_features(features, segments), h_q, h_sigma, h_s, weights)
-            if feature_scale is not None:
-                gain = gain * self.state_scale.to(z.dtype)[:, None] / self.state_scale.to(z.dtype)[:N]  # K = D K̃ D_H⁻¹
+            if scale is not None:
+                gain = gain * scale[:, None] / scale[:N]  # K = D K̃ D_H⁻¹, physical units
             new_x = x + (gain @ residual.unsqueeze(-1)).squeeze(-1)
             if all_update is not None and all_update[point]:
                 prev_post, last_post, last_prior, last_z = last_post, new_x, x, z_point

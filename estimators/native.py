@@ -176,6 +176,7 @@ def run_step(
         models: the motion models (one for the KF).
         z, R, mask, dt, is_init: the step inputs, ``[*B, P, 4]``, ``[*B, P, 4, 4]``, ``[*B, P]``,
             ``[*B]``, ``[*B]``.
+        fallback: repair unfactorable float32 tracks in float64 (float64 needs no repair).
         previous: the previous step's state keys (empty where every track starts here).
         transition, initial_probabilities: the IMM's Markov matrix and start probabilities.
 

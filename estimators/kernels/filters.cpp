@@ -79,7 +79,7 @@ template <typename V> constexpr int width() { return sizeof(V) / sizeof(Scalar<V
 template <typename V> inline V splat(double value) { return V{} + Scalar<V>(value); }
 
 template <typename V, typename F> inline V lanewise(V x, F f) {
-  V out;
+  V out = {};
   for (int l = 0; l < width<V>(); ++l) out[l] = f(x[l]);
   return out;
 }
@@ -207,6 +207,25 @@ template <typename V> struct Innovation {
   V log_likelihood;
 };
 
+// Unrolled Cholesky L L^T = S (no pivoting), with the reciprocal pivots 1/L[j][j]; returns
+// the lanes whose every pivot is positive (a NaN pivot compares false).
+template <int D, typename V> inline auto cholesky(const V S[D][D], V L[D][D], V inverse_diagonal[D]) {
+  auto ok = V{} == V{};
+  for (int j = 0; j < D; ++j) {
+    V pivot = S[j][j];
+    for (int k = 0; k < j; ++k) pivot -= L[j][k] * L[j][k];
+    ok = ok & (pivot > 0);
+    L[j][j] = vsqrt(pivot);
+    inverse_diagonal[j] = splat<V>(1) / L[j][j];
+    for (int i = j + 1; i < D; ++i) {
+      V total = S[i][j];
+      for (int k = 0; k < j; ++k) total -= L[i][k] * L[j][k];
+      L[i][j] = total * inverse_diagonal[j];
+    }
+  }
+  return ok;
+}
+
 // One sequential update with one 4-D point where `valid` (Joseph form, Cholesky solves).
 template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4], const V R_in[4][4], M valid, Innovation<V>& out) {
   V R[4][4], L[4][4] = {}, K[6][4];
@@ -216,20 +235,8 @@ template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4
       R[i][j] = valid ? R_in[i][j] : splat<V>(i == j);
       out.covariance[i][j] = g.P[i][j] + R[i][j];
     }
-  const auto& S = out.covariance;
-  for (int j = 0; j < 4; ++j) {
-    V pivot = S[j][j];
-    for (int k = 0; k < j; ++k) pivot -= L[j][k] * L[j][k];
-    L[j][j] = vsqrt(pivot);
-    const V inverse = splat<V>(1) / L[j][j];
-    for (int i = j + 1; i < 4; ++i) {
-      V total = S[i][j];
-      for (int k = 0; k < j; ++k) total -= L[i][k] * L[j][k];
-      L[i][j] = total * inverse;
-    }
-  }
-  V inverse_diagonal[4];  // multiplications instead of 4 x 13 divisions
-  for (int a = 0; a < 4; ++a) inverse_diagonal[a] = splat<V>(1) / L[a][a];
+  V inverse_diagonal[4];  // multiplications instead of 4 x 13 divisions in the solves
+  cholesky<4>(out.covariance, L, inverse_diagonal);
   // Row i of K = P H^T S^-1 solves S k = P[i][0:4].
   for (int i = 0; i < 6; ++i) {
     V y[4];
@@ -283,23 +290,17 @@ template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4
     }
 }
 
-// Every pivot of the unrolled Cholesky is positive (NaN compares false).
+// The lanes whose covariance is Cholesky-factorable.
 template <typename V> inline auto factorable(const V P[6][6]) {
-  V L[6][6] = {};
-  auto ok = V{} == V{};
-  for (int j = 0; j < 6; ++j) {
-    V pivot = P[j][j];
-    for (int k = 0; k < j; ++k) pivot -= L[j][k] * L[j][k];
-    ok = ok & (pivot > 0);
-    L[j][j] = vsqrt(pivot);
-    const V inverse = splat<V>(1) / L[j][j];
-    for (int i = j + 1; i < 6; ++i) {
-      V total = P[i][j];
-      for (int k = 0; k < j; ++k) total -= L[i][k] * L[j][k];
-      L[i][j] = total * inverse;
-    }
-  }
-  return ok;
+  V L[6][6] = {}, inverse_diagonal[6];
+  return cholesky<6>(P, L, inverse_diagonal);
+}
+
+// Lane bits (of the block's real lanes) where `ok` is false.
+template <typename M> inline uint32_t failing_lanes(M ok, Block b) {
+  uint32_t bad = 0;
+  for (int l = 0; l < b.count; ++l) bad |= ok[l] ? 0u : (1u << l);
+  return bad;
 }
 
 // A track's start from its first real point: x = (z, 0, 0), P = diag(R, var I2), and which
@@ -337,13 +338,26 @@ template <typename V> inline void choose(decltype(V{} > V{}) condition, const Ga
   }
 }
 
-template <typename V, typename IO> inline void load_point(const KbStep& a, Block b, int64_t p, V z[4], V R[4][4]) {
+// Point p's z and R, and whether it updates: real, and not the point a new track started from
+// (written to the updates output).
+template <typename V, typename IO, typename M>
+inline M load_point(const KbStep& a, Block b, int64_t p, const int64_t* first_point, M is_init, V z[4], V R[4][4]) {
   const IO* zs = static_cast<const IO*>(a.z);
   const IO* Rs = static_cast<const IO*>(a.R);
   for (int i = 0; i < 4; ++i) {
     z[i] = load<V>(zs, 4 * a.points, 4 * p + i, b);
     for (int j = 0; j < 4; ++j) R[i][j] = load<V>(Rs, 16 * a.points, 16 * p + 4 * i + j, b);
   }
+  V used;
+  for (int l = 0; l < width<V>(); ++l) used[l] = first_point[l] == p ? 1 : 0;
+  const M valid = load_flag<V>(a.mask, a.points, p, b) & ~((used > 0) & is_init);
+  store_flag(a.updates, a.points, p, b, valid);
+  return valid;
+}
+
+// dt of each lane, 1 where a track starts (its dt is meaningless).
+template <typename V, typename IO, typename M> inline V load_dt(const KbStep& a, Block b, M is_init) {
+  return is_init ? splat<V>(1) : load<V>(static_cast<const IO*>(a.dt), 1, 0, b);
 }
 
 template <typename V, typename IO> inline void store_innovation(const KbStep& a, Block b, int64_t p, const Innovation<V>& in) {
@@ -366,7 +380,7 @@ template <typename S, typename IO> uint32_t kalman_block(const KbStep& a, Block 
   const auto is_init = load_flag<V>(a.is_init, 1, 0, b);
   if (a.has_state) {
     load_gaussian<V>(static_cast<const IO*>(a.state_in), static_cast<const IO*>(a.cov_in), 0, 1, b, g);
-    const V dt = is_init ? splat<V>(1) : load<V>(static_cast<const IO*>(a.dt), 1, 0, b);  // a new track's dt is meaningless
+    const V dt = load_dt<V, IO>(a, b, is_init);
     predict(a.models[0], dt, g);
     choose(is_init, start, g);
   } else {
@@ -374,20 +388,14 @@ template <typename S, typename IO> uint32_t kalman_block(const KbStep& a, Block 
   }
   store_gaussian(static_cast<IO*>(a.prior_state), static_cast<IO*>(a.prior_cov), 0, 1, b, g);
   for (int64_t p = 0; p < a.points; ++p) {
-    V z[4], R[4][4], used;
-    for (int l = 0; l < width<V>(); ++l) used[l] = first_point[l] == p ? 1 : 0;
-    const auto valid = load_flag<V>(a.mask, a.points, p, b) & ~((used > 0) & is_init);
-    store_flag(a.updates, a.points, p, b, valid);
-    load_point<V, IO>(a, b, p, z, R);
+    V z[4], R[4][4];
+    const auto valid = load_point<V, IO>(a, b, p, first_point, is_init, z, R);
     Innovation<V> innovation;
     update(g, z, R, valid, innovation);
     store_innovation<V, IO>(a, b, p, innovation);
   }
   store_gaussian(static_cast<IO*>(a.post_state), static_cast<IO*>(a.post_cov), 0, 1, b, g);
-  const auto ok = factorable(g.P);
-  uint32_t bad = 0;
-  for (int l = 0; l < b.count; ++l) bad |= ok[l] ? 0u : (1u << l);
-  return bad;
+  return failing_lanes(factorable(g.P), b);
 }
 
 // Moment matching of a mixture of r Gaussians over their first D entries: weights w[j],
@@ -427,7 +435,7 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
       mu[i] = load<V>(static_cast<const IO*>(a.prob_in), r, i, b);
       load_gaussian<V>(static_cast<const IO*>(a.state_in), static_cast<const IO*>(a.cov_in), i, r, b, previous[i]);
     }
-    const V dt = is_init ? splat<V>(1) : load<V>(static_cast<const IO*>(a.dt), 1, 0, b);
+    const V dt = load_dt<V, IO>(a, b, is_init);
     for (int j = 0; j < r; ++j) {
       V predicted = V{}, weights[kMaxModels];
       for (int i = 0; i < r; ++i) predicted += mu[i] * S(a.transition[i * r + j]);  // c_bar_j = sum_i mu_i p_ij
@@ -451,11 +459,8 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
     log_weight[j] = vlog(weight[j]);
   }
   for (int64_t p = 0; p < a.points; ++p) {
-    V z[4], R[4][4], used;
-    for (int l = 0; l < width<V>(); ++l) used[l] = first_point[l] == p ? 1 : 0;
-    const auto valid = load_flag<V>(a.mask, a.points, p, b) & ~((used > 0) & is_init);
-    store_flag(a.updates, a.points, p, b, valid);
-    load_point<V, IO>(a, b, p, z, R);
+    V z[4], R[4][4];
+    const auto valid = load_point<V, IO>(a, b, p, first_point, is_init, z, R);
     // The mixture's predictive moments for this point (for NIS and its likelihood): the
     // models' priors weighted by the current mode probabilities.
     V prior_position[kMaxModels][4];
@@ -493,9 +498,7 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
   combine_models(r, weight, model, combined);
   store_gaussian(static_cast<IO*>(a.post_state), static_cast<IO*>(a.post_cov), 0, 1, b, combined);
   ok = ok & factorable(combined.P);
-  uint32_t bad = 0;
-  for (int l = 0; l < b.count; ++l) bad |= ok[l] ? 0u : (1u << l);
-  return bad;
+  return failing_lanes(ok, b);
 }
 
 template <typename IO, uint32_t (*Compute)(const KbStep&, Block), uint32_t (*Repair)(const KbStep&, Block)>
