@@ -33,7 +33,6 @@ learned in those units, ``K = D K̃ D_H⁻¹`` with ``D = diag(state_scale)``. T
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -110,66 +109,20 @@ class GainNetwork(nn.Module):
         hidden_s: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Features F1–F4 (normalised) and hidden states in; ``(gain, h_Q, h_Σ, h_S)`` out."""
-        features = torch.cat([obs_diff, innovation, evolution_diff, update_diff], -1)
-        return self.fused_step(features, hidden_q, hidden_sigma, hidden_s, self.fused_weights())
-
-    def fused_weights(self) -> FusedWeights:
-        """The block-diagonal weights of :meth:`fused_step`, built from the parameters (so
-        gradients reach them). Build once per sequence, not per step."""
-        m, n = self.state_dim, self.measurement_dim
-        fc7, fc6, fc5 = self.fc7[0], self.fc6[0], self.fc5[0]
-        q, sigma, s = self.gru_q, self.gru_sigma, self.gru_s
-        return FusedWeights(
-            # fc7 | fc6 | fc5 on F1⊕F2 | F3 | F4
-            torch.block_diag(fc7.weight, fc6.weight, fc5.weight), torch.cat([fc7.bias, fc6.bias, fc5.bias]),
-            # The GRUs' input projections of those outputs: S's of fc7's, Σ's of fc6's, Q's of fc5's.
-            torch.block_diag(s.weight_ih[:, n * n:], sigma.weight_ih[:, m * m:], q.weight_ih),
-            torch.cat([s.bias_ih, sigma.bias_ih, q.bias_ih]),
-            # The three hidden projections, on h_S ⊕ h_Σ ⊕ h_Q.
-            torch.block_diag(s.weight_hh, sigma.weight_hh, q.weight_hh), torch.cat([s.bias_hh, sigma.bias_hh, q.bias_hh]),
-        )
-
-    def fused_step(self, features: Tensor, hidden_q: Tensor, hidden_sigma: Tensor, hidden_s: Tensor,
-                   weights: FusedWeights) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """:meth:`forward` on ``features = F1 ⊕ F2 ⊕ F3 ⊕ F4`` (``[N, 2n + 2m]``, each normalised).
-
-        The same function as calling the blocks one by one, with fewer, larger products:
-        FC5, FC6 and FC7 are one block-diagonal product, so are the parts of the three GRUs'
-        input projections that depend on them, and so are the three hidden projections (all
-        known at the start of the update). What is left depends on the chain Q → Σ → S.
-        """
-        m, n = self.state_dim, self.measurement_dim
-        sigma, s = self.gru_sigma, self.gru_s
-        h_s3, h_sigma3 = 3 * n * n, 3 * m * m
-        embedded = torch.addmm(weights.input_bias, features, weights.input_weight.t()).relu_()
-        input_gates = torch.addmm(weights.input_gate_bias, embedded, weights.input_gate_weight.t())
-        hidden_gates = torch.addmm(weights.hidden_gate_bias, torch.cat([hidden_s, hidden_sigma, hidden_q], -1),
-                                   weights.hidden_gate_weight.t())
-        s_in, sigma_in, q_in = input_gates.split([h_s3, h_sigma3, h_sigma3], -1)
-        s_hidden, sigma_hidden, q_hidden = hidden_gates.split([h_s3, h_sigma3, h_sigma3], -1)
-
-        hidden_q = _gru_gates(q_in, q_hidden, hidden_q)
-        out_sigma = _gru_gates(torch.addmm(sigma_in, hidden_q, sigma.weight_ih[:, :m * m].t()), sigma_hidden, hidden_sigma)
-        out_fc1 = _dense(self.fc1, out_sigma)
-        hidden_s = _gru_gates(torch.addmm(s_in, out_fc1, s.weight_ih[:, :n * n].t()), s_hidden, hidden_s)
+        # Functional calls on the modules' own parameters: the same arithmetic as calling
+        # the modules, without ~26 Python module dispatches per update (the per-step
+        # overhead that dominates at small batch).
+        hidden_q = _gru(self.gru_q, _dense(self.fc5, update_diff), hidden_q)
+        out_sigma = _gru(self.gru_sigma, torch.cat([hidden_q, _dense(self.fc6, evolution_diff)], -1), hidden_sigma)
+        in_s = torch.cat([_dense(self.fc1, out_sigma), _dense(self.fc7, torch.cat([obs_diff, innovation], -1))], -1)
+        hidden_s = _gru(self.gru_s, in_s, hidden_s)
         fc2_hidden, fc2_out = self.fc2[0], self.fc2[2]
         hidden_fc2 = nnf.linear(torch.cat([out_sigma, hidden_s], -1), fc2_hidden.weight, fc2_hidden.bias).relu_()
         gain = nnf.linear(hidden_fc2, fc2_out.weight, fc2_out.bias)
         # Backward flow: FC4's output, not the Σ-GRU's, is the next h_Σ (the reference).
         out_fc3 = _dense(self.fc3, torch.cat([hidden_s, gain], -1))
         hidden_sigma = _dense(self.fc4, torch.cat([out_sigma, out_fc3], -1))
-        return gain.view(-1, m, n), hidden_q, hidden_sigma, hidden_s
-
-
-class FusedWeights(NamedTuple):
-    """Block-diagonal weights of :meth:`GainNetwork.fused_step`."""
-
-    input_weight: Tensor
-    input_bias: Tensor
-    input_gate_weight: Tensor
-    input_gate_bias: Tensor
-    hidden_gate_weight: Tensor
-    hidden_gate_bias: Tensor
+        return gain.view(-1, self.state_dim, self.measurement_dim), hidden_q, hidden_sigma, hidden_s
 
 
 def _dense(block: nn.Sequential, x: Tensor) -> Tensor:
@@ -178,21 +131,13 @@ def _dense(block: nn.Sequential, x: Tensor) -> Tensor:
     return nnf.linear(x, linear.weight, linear.bias).relu_()
 
 
-def _gru_gates(input_gates: Tensor, hidden_gates: Tensor, hidden: Tensor) -> Tensor:
-    """``nn.GRUCell``'s update from its two projections ``W_i x + b_i`` and ``W_h h + b_h``
-    (gate order r, z, n): ``h' = (1 − z) n + z h = lerp(n, h, z)``."""
-    size = hidden.shape[-1]
-    reset_update = torch.sigmoid(input_gates[:, :2 * size] + hidden_gates[:, :2 * size])
-    candidate = torch.tanh(torch.addcmul(input_gates[:, 2 * size:], reset_update[:, :size], hidden_gates[:, 2 * size:]))
-    return torch.lerp(candidate, hidden, reset_update[:, size:])
+def _gru(cell: nn.GRUCell, x: Tensor, hidden: Tensor) -> Tensor:
+    """``cell(x, hidden)`` without the module call (the same ATen kernel nn.GRUCell uses)."""
+    return torch.gru_cell(x, hidden, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
 
 
-def _normalise_features(features: Tensor, segments: Tensor) -> Tensor:
-    """Each of F1–F4 (the column ``segments [d, 4]`` marks) divided by ``max(‖F‖, eps)``, as
-    ``F.normalize`` does, in five operations for all four. The clamp comes before the square
-    root (the same value) so that a zero feature has a zero gradient, not NaN."""
-    norms = (features.square() @ segments).clamp_min_(FEATURE_EPS**2).sqrt_()
-    return features / (norms @ segments.t())
+def _normalise(x: Tensor) -> Tensor:
+    return nnf.normalize(x, p=2.0, dim=-1, eps=FEATURE_EPS)
 
 
 def _matrix_tensor(value, size: int, default: float, name: str) -> Tensor:
@@ -377,11 +322,11 @@ class KalmanNet(Estimator):
         z_t, updates_t, transition_t, is_init_t, init_state_t = (
             v.transpose(0, 1).contiguous() for v in (z, updates, transition, is_init, init_state)
         )
-        per_step, constants = [], self._network_constants(z)
+        per_step = []
         for t in range(steps):
             out = self._recurrence(
                 z_t[t], updates_t[t], transition_t[t], is_init_t[t], init_state_t[t], carry,
-                any_restart=any_restart[t], all_update=all_update[t], constants=constants,
+                any_restart=any_restart[t], all_update=all_update[t],
             )
             carry = {k: out[k] for k in self.state_keys}
             per_step.append(out)
@@ -407,24 +352,11 @@ class KalmanNet(Estimator):
             keys.KALMANNET_LAST_MEASUREMENT: init_state[:, :N],
         }
 
-    def _network_constants(self, z: Tensor) -> tuple:
-        """What every update reuses: the fused weights, the features' segment indicator and
-        their units (None for SI). Built once per sequence (gradients reach the parameters)."""
-        sizes = (N, N, M, M)  # F1, F2, F3, F4
-        segments = torch.block_diag(*(torch.ones(d, 1, dtype=z.dtype, device=z.device) for d in sizes))
-        feature_scale = None
-        if self.state_scale is not None:
-            scale = self.state_scale.to(z.dtype)
-            feature_scale = torch.cat([scale[:N], scale[:N], scale, scale])
-        return self.gain_network.fused_weights(), segments, feature_scale
-
-    def _recurrence(self, z, updates, transition, is_init, init_state, state, any_restart=True, all_update=None,
-                    constants=None) -> dict:
+    def _recurrence(self, z, updates, transition, is_init, init_state, state, any_restart=True, all_update=None) -> dict:
         """Predict and the step's learned-gain updates on flat ``[N_tracks, ...]`` tensors: the hot path.
 
         ``any_restart`` False and ``all_update[p]`` True are promises (checked by the caller)
         that let it skip the restart and masking selects; the result is the same.
-        ``constants`` is :meth:`_network_constants`, built once by a caller that loops.
         """
         if keys.POSTERIOR_STATE in state:
             x = (transition @ state[keys.POSTERIOR_STATE].unsqueeze(-1)).squeeze(-1)
@@ -440,17 +372,15 @@ class KalmanNet(Estimator):
         h_q, h_sigma, h_s = (carry[k] for k in HIDDEN_KEYS)
         last_post, prev_post, last_prior, last_z = (carry[k] for k in MEMORY_KEYS)
 
-        weights, segments, feature_scale = constants if constants is not None else self._network_constants(z)
         scale = None if self.state_scale is None else self.state_scale.to(z.dtype)
         gains, residuals = [], []
         for point in range(z.shape[-2]):
             z_point = z[:, point]
             residual = z_point - x[:, :N]
-            features = torch.cat([z_point - last_z, residual, last_post - prev_post, last_post - last_prior], -1)
-            if feature_scale is not None:
-                features = features / feature_scale
-            gain, new_h_q, new_h_sigma, new_h_s = self.gain_network.fused_step(
-                _normalise_features(features, segments), h_q, h_sigma, h_s, weights)
+            features = [z_point - last_z, residual, last_post - prev_post, last_post - last_prior]
+            if scale is not None:
+                features = [f / (scale[:N] if f.shape[-1] == N else scale) for f in features]
+            gain, new_h_q, new_h_sigma, new_h_s = self.gain_network(*map(_normalise, features), h_q, h_sigma, h_s)
             if scale is not None:
                 gain = gain * scale[:, None] / scale[:N]  # K = D K̃ D_H⁻¹, physical units
             new_x = x + (gain @ residual.unsqueeze(-1)).squeeze(-1)

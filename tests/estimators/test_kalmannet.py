@@ -54,8 +54,8 @@ def test_block_shapes_follow_design_table():
     assert (net.fc2[0].in_features, net.fc2[0].out_features, net.fc2[2].out_features) == (52, 2080, 24)
 
 
-def test_fused_network_equals_the_blocks_called_one_by_one():
-    """fused_step's block-diagonal products compute architecture #2 exactly (float64)."""
+def test_network_equals_the_blocks_called_one_by_one():
+    """The functional forward (no module dispatch) computes architecture #2 exactly (float64)."""
     torch.manual_seed(4)
     net = GainNetwork().double()
     feats = [torch.nn.functional.normalize(torch.randn(5, d, dtype=torch.float64), dim=-1) for d in (4, 4, 6, 6)]
@@ -68,20 +68,6 @@ def test_fused_network_equals_the_blocks_called_one_by_one():
     expected_sigma = net.fc4(torch.cat([out_sigma, net.fc3(torch.cat([expected_s, expected_gain], -1))], -1))
     for got, want in ((gain.flatten(1), expected_gain), (new_h_q, expected_q), (new_h_s, expected_s), (new_h_sigma, expected_sigma)):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
-
-
-def test_feature_normalisation_matches_f_normalize_and_has_finite_gradients_at_zero():
-    from estimators.kalmannet import FEATURE_EPS, _normalise_features
-
-    feats = [torch.randn(3, d, dtype=torch.float64) for d in (4, 4, 6, 6)]
-    feats[2][0] = 0.0  # F3 is exactly zero at a track's first update
-    joined = torch.cat(feats, -1).requires_grad_(True)
-    segments = torch.block_diag(*(torch.ones(d, 1, dtype=torch.float64) for d in (4, 4, 6, 6)))
-    normalised = _normalise_features(joined, segments)
-    expected = torch.cat([torch.nn.functional.normalize(f, dim=-1, eps=FEATURE_EPS) for f in feats], -1)
-    torch.testing.assert_close(normalised, expected, rtol=1e-12, atol=1e-12)
-    normalised.sum().backward()
-    assert torch.isfinite(joined.grad).all()
 
 
 def test_hidden_sigma_is_fc4_output_not_gru_output():
