@@ -118,10 +118,13 @@ def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: 
         ``state [*B, 6]``, ``covariance [*B, 6, 6]`` and ``used [*B, P]``, true at the point
         consumed by the initialisation.
     """
-    first = mask.to(torch.int8).argmax(-1)  # index of the first real point
-    used = torch.nn.functional.one_hot(first, mask.shape[-1]).bool() & mask
-    z0 = torch.take_along_dim(z, first[..., None, None], dim=-2).squeeze(-2)
-    R0 = torch.take_along_dim(R, first[..., None, None, None], dim=-3).squeeze(-3)
+    if mask.shape[-1] == 1:  # the first point is the only one: no gather needed
+        used, z0, R0 = mask, z[..., 0, :], R[..., 0, :, :]
+    else:
+        first = mask.to(torch.int8).argmax(-1)  # index of the first real point
+        used = torch.nn.functional.one_hot(first, mask.shape[-1]).bool() & mask
+        z0 = torch.take_along_dim(z, first[..., None, None], dim=-2).squeeze(-2)
+        R0 = torch.take_along_dim(R, first[..., None, None, None], dim=-3).squeeze(-3)
     batch = z.shape[:-2]
     state = torch.cat([z0, z0.new_zeros(*batch, 2)], dim=-1)
     covariance = z.new_zeros(*batch, 6, 6)

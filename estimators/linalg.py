@@ -20,6 +20,8 @@ Example:
 
 from __future__ import annotations
 
+import functools
+
 from numbers import Number
 
 import torch
@@ -178,8 +180,14 @@ def pack(entries, like: Tensor) -> Tensor:
     entries broadcast to the common shape of the entries and ``like``."""
     nested = isinstance(entries[0], list)
     flat = [e for row in entries for e in row] if nested else list(entries)
-    tensors = [e for e in flat if isinstance(e, Tensor)]
-    shape = torch.broadcast_shapes(like.shape, *(e.shape for e in tensors))
-    flat = [e.expand(shape) if isinstance(e, Tensor) else like.new_full(shape, e) for e in flat]
-    out = torch.stack(flat, dim=-1)
+    tensors = {i: e for i, e in enumerate(flat) if isinstance(e, Tensor)}
+    shape = torch.broadcast_shapes(like.shape, *(e.shape for e in tensors.values()))
+    dtype = functools.reduce(torch.promote_types, (e.dtype for e in tensors.values()), like.dtype)
+    # The constants in one copy, then the tensor entries written in (differentiable):
+    # a model's F or Q is mostly constants, and one stack of 36 expanded entries costs
+    # several times more.
+    constants = torch.tensor([0.0 if i in tensors else float(e) for i, e in enumerate(flat)], dtype=dtype, device=like.device)
+    out = constants.expand(*shape, len(flat)).clone()
+    for i, e in tensors.items():
+        out[..., i] = e
     return out.unflatten(-1, (len(entries), len(entries[0]))) if nested else out
