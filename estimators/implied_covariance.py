@@ -111,20 +111,21 @@ def implied_covariance(gain: Tensor, R: Tensor) -> ImpliedCovariance:
     )
 
 
-def assemble_covariance(observed: Tensor, cross: Tensor) -> tuple[Tensor, Tensor]:
-    """A ``[*B, 6, 6]`` covariance from its observed block and acceleration–observed cross block.
-
-    Returns:
-        ``(covariance, known)``: the acceleration block is :data:`UNKNOWN` (NaN) and False
-        in ``known``; every other entry is filled and True.
-    """
+def assemble_covariance(observed: Tensor, cross: Tensor) -> Tensor:
+    """A ``[*B, 6, 6]`` covariance from its observed block and acceleration–observed cross block;
+    the acceleration block is :data:`UNKNOWN` (NaN), see :func:`known_entries`."""
     batch = observed.shape[:-2]
     top = torch.cat([observed, cross.mT], dim=-1)
     bottom = torch.cat([cross, torch.full((*batch, N_STATE - N_OBS, N_STATE - N_OBS), UNKNOWN, dtype=observed.dtype, device=observed.device)], dim=-1)
-    covariance = torch.cat([top, bottom], dim=-2)
-    known = torch.ones(covariance.shape, dtype=torch.bool, device=covariance.device)
-    known[..., N_OBS:, N_OBS:] = False
-    return covariance, known
+    return torch.cat([top, bottom], dim=-2)
+
+
+def known_entries(known: Tensor) -> Tensor:
+    """``[*B]`` bool -> ``[*B, 6, 6]``: every entry but the acceleration block where ``known``
+    (the covariance was implied by a gain or is a restart's), none elsewhere."""
+    pattern = torch.ones(N_STATE, N_STATE, dtype=torch.bool, device=known.device)
+    pattern[N_OBS:, N_OBS:] = False
+    return pattern & known[..., None, None]
 
 
 def gaussian_log_likelihood(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor]:

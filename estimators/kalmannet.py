@@ -40,9 +40,11 @@ from torch.nn import functional as nnf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 
-from estimators import keys
+from estimators import keys, native
 from estimators.base import Estimator
-from estimators.implied_covariance import UNKNOWN, assemble_covariance, implied_covariance, log_likelihood_from_cholesky
+from estimators.implied_covariance import (
+    UNKNOWN, assemble_covariance, implied_covariance, known_entries, log_likelihood_from_cholesky,
+)
 from estimators.kalman import initial_estimate
 from estimators.motion import ConstantAcceleration, MotionModel
 from estimators.validation import check_step_inputs
@@ -179,6 +181,9 @@ class KalmanNet(Estimator):
             clusters: every training loss of the study's default data was non-finite (126 of
             126 steps skipped, measured), so nothing was ever learned.
         validate: check each step's inputs.
+        native: where no gradient is needed, on the CPU, run the recurrence on the fused
+            kernel of :mod:`estimators.native` (the same numbers up to rounding, several times
+            faster); training and other devices take the torch path.
 
     Example:
         >>> import torch
@@ -204,11 +209,12 @@ class KalmanNet(Estimator):
         out_mult: int = 40,
         zero_initial_gain: bool = True,
         validate: bool = True,
+        native: bool = True,
     ) -> None:
         # No float64 fallback: it recomputes tracks whose 6x6 posterior is not factorable,
         # and KalmanNet's never is (its acceleration block is unknown, NaN); the implied
         # covariance's own validity is reported in ("kalmannet", "covariance_valid").
-        super().__init__(validate=validate, float64_fallback=False)
+        super().__init__(validate=validate, float64_fallback=False, native=native)
         self.motion = motion if motion is not None else ConstantAcceleration()
         self.gain_network = GainNetwork(M, N, in_mult, out_mult)
         if zero_initial_gain:
@@ -262,6 +268,32 @@ class KalmanNet(Estimator):
             raise ValueError(f"key {keys.MEASUREMENT_Z!r}: on {z.device}, but KalmanNet's parameters are on {weight.device}")
 
     def step(self, z, R, mask, dt, is_init, state):
+        return self._step(z, R, mask, dt, is_init, state, use_kernel=False)
+
+    def native_step(self, inputs, state):
+        return self._step(*inputs, state, use_kernel=True) if self._kernel_applies([*inputs, *state.values()]) else None
+
+    def _kernel_applies(self, tensors) -> bool:
+        """Whether the fused CPU kernel (:func:`estimators.native.run_kalmannet`) can run the
+        recurrence: the exact classes (a subclass may change the equations) and the
+        conditions of :func:`estimators.native.applicable`."""
+        return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
+                and native.applicable(list(tensors), (), tuple(self.parameters())))
+
+    def _kernel_recurrence(self, z, updates, transition, is_init, init_state, state, R=None, init_cov=None) -> dict:
+        """The recurrence over ``[N, T, ...]`` sequences on the kernel: ``_recurrence``'s
+        outputs stacked over time, and with ``R`` and ``init_cov`` those of
+        :meth:`_covariance_outputs` instead of ``"gains"`` and ``"residuals"``."""
+        initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
+        out = native.run_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state,
+                                   state, R, init_cov)
+        out[keys.INNOVATION_MASK] = updates
+        if R is not None:
+            out[keys.KALMANNET_GAIN], out[keys.INNOVATION_RESIDUAL] = out.pop("gains"), out.pop("residuals")
+            out[keys.POSTERIOR_COVARIANCE_KNOWN] = known_entries(updates.any(-1) | is_init)
+        return out
+
+    def _step(self, z, R, mask, dt, is_init, state, use_kernel):
         self._check_dtype(z)
         batch, n_points = z.shape[:-2], z.shape[-2]
         z, R = z.reshape(-1, n_points, N), R.reshape(-1, n_points, N, N)
@@ -270,8 +302,13 @@ class KalmanNet(Estimator):
         init_state, init_cov, used = initial_estimate(z, R, mask, 1.0)
         updates = mask & ~(used & is_init[:, None])
         safe_dt = torch.where(is_init, torch.ones_like(dt), dt)  # dt of a new track is meaningless
-        out = self._recurrence(z, updates, self.motion.transition(safe_dt), is_init, init_state, state)
-        out.update(self._covariance_outputs(out.pop("gains"), out.pop("residuals"), R, updates, is_init, init_cov))
+        inputs = (z, updates, self.motion.transition(safe_dt), is_init, init_state)
+        if use_kernel:
+            out = self._kernel_recurrence(*(t.unsqueeze(1) for t in inputs), state, R.unsqueeze(1), init_cov.unsqueeze(1))
+            out = {k: v.squeeze(1) for k, v in out.items()}
+        else:
+            out = self._recurrence(*inputs, state)
+            out.update(self._covariance_outputs(out.pop("gains"), out.pop("residuals"), R, updates, is_init, init_cov))
         return {k: v.reshape(torch.Size([*batch, *v.shape[1:]])) for k, v in out.items()}
 
     def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None, covariances: bool = True) -> TensorDictBase:
@@ -280,7 +317,9 @@ class KalmanNet(Estimator):
         Everything that does not depend on the recurrence (initial estimates, ``F(dt)``,
         which points update, and all implied covariances) is computed for the whole
         sequence at once; the Python loop over time runs the network and the state update
-        only, skipping restarts and masking on steps where no track needs them.
+        only, skipping restarts and masking on steps where no track needs them. Where no
+        gradient is needed on the CPU, the fused kernel runs the whole recurrence and the
+        covariances instead (``native``).
 
         Args:
             sequence: ``[*B, T]`` step inputs of the schema.
@@ -314,6 +353,22 @@ class KalmanNet(Estimator):
         init_state, init_cov, used = initial_estimate(z, R, mask, 1.0)
         updates = mask & ~(used & is_init[..., None])
         transition = self.motion.transition(torch.where(is_init, torch.ones_like(dt), dt))
+        if self._kernel_applies([z, R, dt, *carry.values()]):
+            stacked = self._kernel_recurrence(z, updates, transition, is_init, init_state, carry, *((R, init_cov) if covariances else ()))
+        else:
+            stacked = self._loop_recurrence(z, updates, transition, is_init, init_state, carry)
+        if "gains" in stacked:  # the covariance outputs, unless the kernel computed them
+            gains, residuals = stacked.pop("gains"), stacked.pop("residuals")
+            if covariances:
+                stacked.update(self._covariance_outputs(gains, residuals, R, updates, is_init, init_cov))
+            else:
+                stacked.update({keys.KALMANNET_GAIN: gains, keys.INNOVATION_RESIDUAL: residuals})
+        shape = (*batch, steps)
+        return TensorDict({k: v.reshape(*shape, *v.shape[2:]) for k, v in stacked.items()}, batch_size=shape, device=sequence.device)
+
+    def _loop_recurrence(self, z, updates, transition, is_init, init_state, carry) -> dict:
+        """The recurrence over ``[N, T, ...]`` sequences in torch, a Python loop over time."""
+        steps = z.shape[1]
         # One host sync up front, so that the loop can skip work no track needs.
         any_restart = is_init.any(0).tolist()
         all_update = updates.all(0).tolist()
@@ -330,14 +385,7 @@ class KalmanNet(Estimator):
             )
             carry = {k: out[k] for k in self.state_keys}
             per_step.append(out)
-        stacked = {k: torch.stack([o[k] for o in per_step], 1) for k in per_step[0]}
-        gains, residuals = stacked.pop("gains"), stacked.pop("residuals")
-        if covariances:
-            stacked.update(self._covariance_outputs(gains, residuals, R, updates, is_init, init_cov))
-        else:
-            stacked.update({keys.KALMANNET_GAIN: gains, keys.INNOVATION_RESIDUAL: residuals})
-        shape = (*batch, steps)
-        return TensorDict({k: v.reshape(*shape, *v.shape[2:]) for k, v in stacked.items()}, batch_size=shape, device=sequence.device)
+        return {k: torch.stack([o[k] for o in per_step], 1) for k in per_step[0]}
 
     def _fresh_state(self, init_state: Tensor) -> dict:
         """Hidden states and last-update memory of a track that starts at ``init_state``."""
@@ -461,21 +509,20 @@ class KalmanNet(Estimator):
         def block(first_choice, first_value, second_choice, second_value):
             return torch.where(first_choice, first_value, torch.where(second_choice, second_value, UNKNOWN))
 
-        prior_cov, known = assemble_covariance(
+        prior_cov = assemble_covariance(
             block(restart, start_observed, has_update, pick(implied.prior_observed, first)),
             block(restart, start_cross, has_update, pick(implied.prior_cross, first)),
         )
-        posterior_cov, _ = assemble_covariance(
+        posterior_cov = assemble_covariance(
             block(has_update, pick(implied.posterior_observed, last), restart, start_observed),
             block(has_update, pick(implied.posterior_cross, last), restart, start_cross),
         )
-        posterior_known = known & (has_update | restart)
         # A restart's R₀ is positive definite: the inputs were validated (or are trusted).
         covariance_valid = torch.where(any_update, pick(implied.posterior_valid, last), is_init)
         return {
             keys.PRIOR_COVARIANCE: prior_cov,
             keys.POSTERIOR_COVARIANCE: posterior_cov,
-            keys.POSTERIOR_COVARIANCE_KNOWN: posterior_known,
+            keys.POSTERIOR_COVARIANCE_KNOWN: known_entries(any_update | is_init),
             keys.INNOVATION_RESIDUAL: residuals,
             keys.INNOVATION_COVARIANCE: innovation_cov,
             keys.INNOVATION_LOG_LIKELIHOOD: log_likelihood,

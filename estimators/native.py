@@ -1,24 +1,27 @@
-"""Fused CPU kernels of the Kalman filter and IMM step, built from C++ on first use.
+"""Fused CPU kernels of the Kalman filter and IMM step and of KalmanNet's inference, built from C++ on first use.
 
-The torch code in :mod:`estimators.kalman` and :mod:`estimators.imm` is the reference: it
-runs anywhere, is differentiable and can be compiled. For the commonest case of all, filtering
-on the CPU with nothing to learn, ``estimators/kernels/filters.cpp`` does the same step in one
-pass per block of tracks (SIMD lanes across tracks, every intermediate in registers, threads
-across blocks), which is several times faster. An estimator uses it when every condition
-holds, and otherwise silently takes the torch path:
+The torch code in :mod:`estimators.kalman`, :mod:`estimators.imm` and
+:mod:`estimators.kalmannet` is the reference: it runs anywhere, is differentiable and can be
+compiled. For the commonest case of all, filtering on the CPU with nothing to learn, the
+kernels in ``estimators/kernels/`` do the same arithmetic in one pass per block of tracks
+(SIMD lanes across tracks, every intermediate in registers or the L1 cache, threads across
+blocks), which is several times faster: ``filters.cpp`` one KF or IMM step, ``kalmannet.cpp``
+KalmanNet's whole recurrence over a sequence with the covariances its gains imply. An
+estimator uses them when every condition holds, and otherwise silently takes the torch path:
 
 * the tensors are on the CPU, float32 or float64, and no gradient is needed (grad mode off,
   or nothing involved requires grad);
 * the estimator is exactly :class:`~estimators.KalmanFilter` or :class:`~estimators.IMM`
-  (subclasses change the equations) over the built-in motion models, at most
-  at most 8 of them (``kMaxModels`` in the source);
+  (subclasses change the equations) over the built-in motion models, at most 8 of them
+  (``kMaxModels`` in the source), or exactly :class:`~estimators.KalmanNet` (any motion model:
+  it receives ``F(dt)`` as a tensor);
 * a C++ compiler is found (``$CXX``, else ``c++`` or ``g++``) and the build succeeds. The
   library is compiled once per source, compiler and CPU into ``$KALMANBENCH_CACHE``
   (default ``~/.cache/kalmanbench``), written under a temporary name and renamed, so a
   concurrent or interrupted build never leaves a broken file.
 
-``KALMANBENCH_NATIVE=0`` switches it off for the process; ``native=False`` on an estimator
-switches it off for that estimator. Tests compare the two paths on every output.
+``KALMANBENCH_NATIVE=0`` switches them off for the process; ``native=False`` on an estimator
+switches them off for that estimator. Tests compare the two paths on every output.
 
 Example:
     >>> from estimators import native
@@ -44,9 +47,11 @@ from torch import Tensor
 
 from estimators import keys
 
-SOURCE = Path(__file__).with_name("kernels") / "filters.cpp"
+KERNELS = Path(__file__).with_name("kernels")
+SOURCES = (KERNELS / "filters.cpp", KERNELS / "kalmannet.cpp")
+HEADERS = (KERNELS / "simd.h",)
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-pthread"]
-ABI_VERSION = 1
+ABI_VERSION = 2
 KINDS = {"ConstantVelocity": 0, "ConstantAcceleration": 1, "ConstantTurn": 2}
 
 
@@ -65,6 +70,41 @@ class _Step(ctypes.Structure):
     _fields_ += [("initial_acceleration_variance", ctypes.c_double)]
     _fields_ += [(name, ctypes.c_void_p) for name in _POINTERS]
     _fields_ += [("repaired", ctypes.c_int64)]
+
+
+# KalmanNet's weights in the order of enum KbWeight in kalmannet.cpp: (module path, attribute).
+_KALMANNET_WEIGHTS = tuple(
+    (block, name)
+    for group in (
+        [("fc5.0", "weight"), ("fc5.0", "bias")],
+        [("gru_q", n) for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")],
+        [("fc6.0", "weight"), ("fc6.0", "bias")],
+        [("gru_sigma", n) for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")],
+        [("fc1.0", "weight"), ("fc1.0", "bias"), ("fc7.0", "weight"), ("fc7.0", "bias")],
+        [("gru_s", n) for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")],
+        [("fc2.0", "weight"), ("fc2.0", "bias"), ("fc2.2", "weight"), ("fc2.2", "bias")],
+        [("fc3.0", "weight"), ("fc3.0", "bias"), ("fc4.0", "weight"), ("fc4.0", "bias")],
+    )
+    for block, name in group
+)
+# KalmanNet's recurrent state in the order of enum KbState, with each entry's size.
+KALMANNET_STATE = {
+    keys.POSTERIOR_STATE: 6, keys.KALMANNET_HIDDEN_Q: 36, keys.KALMANNET_HIDDEN_SIGMA: 36, keys.KALMANNET_HIDDEN_S: 16,
+    keys.KALMANNET_LAST_POSTERIOR: 6, keys.KALMANNET_PREVIOUS_POSTERIOR: 6, keys.KALMANNET_LAST_PRIOR: 6,
+    keys.KALMANNET_LAST_MEASUREMENT: 4,
+}
+
+
+class _KalmanNet(ctypes.Structure):
+    # Field order and types mirror struct KbKalmanNet in kalmannet.cpp.
+    _fields_ = [(name, ctypes.c_int64) for name in ("n", "steps", "points", "has_state", "threads", "in_mult", "fc2_hidden",
+                                                    "covariances")]
+    _fields_ += [("weights", ctypes.c_void_p * len(_KALMANNET_WEIGHTS))]
+    _fields_ += [(name, ctypes.c_void_p) for name in ("initial_q", "initial_sigma", "initial_s", "state_scale", "z",
+                                                      "transition", "init_state", "R", "init_cov", "updates", "is_init")]
+    _fields_ += [("state_in", ctypes.c_void_p * len(KALMANNET_STATE)), ("state_out", ctypes.c_void_p * len(KALMANNET_STATE))]
+    _fields_ += [(name, ctypes.c_void_p) for name in ("prior_state", "gain", "residual", "prior_cov", "post_cov", "innovation_cov",
+                                                      "log_likelihood", "covariance_valid", "innovation_valid")]
 
 
 def _cpu_identity() -> str:
@@ -89,28 +129,32 @@ def _build() -> ctypes.CDLL:
     if compiler is None:
         raise RuntimeError("no C++ compiler found ($CXX, c++, g++)")
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True).stdout
-    digest = hashlib.sha256("\n".join([SOURCE.read_text(), compiler, version, *FLAGS, _cpu_identity()]).encode()).hexdigest()[:16]
+    texts = [path.read_text() for path in (*SOURCES, *HEADERS)]
+    digest = hashlib.sha256("\n".join([*texts, compiler, version, *FLAGS, _cpu_identity()]).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("KALMANBENCH_CACHE", Path.home() / ".cache" / "kalmanbench"))
-    target = cache / f"filters-{digest}.so"
+    target = cache / f"kernels-{digest}.so"
     if not target.exists():
         cache.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=target.stem, suffix=".so.tmp", dir=cache)
         os.close(fd)
         try:
-            result = subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+            result = subprocess.run([compiler, *FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
             if result.returncode != 0:
-                raise RuntimeError(f"{compiler} failed on {SOURCE}:\n{result.stderr[-2000:]}")
+                raise RuntimeError(f"{compiler} failed on {', '.join(map(str, SOURCES))}:\n{result.stderr[-2000:]}")
             os.replace(tmp, target)
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
     library = ctypes.CDLL(str(target))
-    library.kb_abi_version.restype = library.kb_max_models.restype = ctypes.c_int64
+    library.kb_abi_version.restype = library.kb_max_models.restype = library.kb_kalmannet_weights.restype = ctypes.c_int64
     if library.kb_abi_version() != ABI_VERSION:
         raise RuntimeError(f"{target}: ABI version {library.kb_abi_version()}, expected {ABI_VERSION}")
-    for name in ("kb_kalman_step_float32", "kb_kalman_step_float64", "kb_imm_step_float32", "kb_imm_step_float64"):
-        getattr(library, name).argtypes = [ctypes.POINTER(_Step)]
-        getattr(library, name).restype = None
+    if library.kb_kalmannet_weights() != len(_KALMANNET_WEIGHTS):
+        raise RuntimeError(f"{target}: {library.kb_kalmannet_weights()} KalmanNet weights, expected {len(_KALMANNET_WEIGHTS)}")
+    for name, arguments in (("kb_kalman_step", _Step), ("kb_imm_step", _Step), ("kb_kalmannet", _KalmanNet)):
+        for dtype in ("float32", "float64"):
+            getattr(library, f"{name}_{dtype}").argtypes = [ctypes.POINTER(arguments)]
+            getattr(library, f"{name}_{dtype}").restype = None
     return library
 
 
@@ -238,5 +282,81 @@ def run_step(
             keys.IMM_PROBABILITIES: shaped(out["prob"], r),
             keys.IMM_STATE: shaped(out["model_state"], r, 6),
             keys.IMM_COVARIANCE: shaped(out["model_cov"], r, 6, 6),
+        })
+    return result
+
+
+def run_kalmannet(
+    network,
+    initial_hidden: tuple[Tensor, Tensor, Tensor],
+    state_scale: Tensor | None,
+    z: Tensor,
+    updates: Tensor,
+    transition: Tensor,
+    is_init: Tensor,
+    init_state: Tensor,
+    state: dict,
+    R: Tensor | None = None,
+    init_cov: Tensor | None = None,
+) -> dict:
+    """KalmanNet's recurrence over whole sequences on the kernel (inference only).
+
+    Args:
+        network: the :class:`~estimators.kalmannet.GainNetwork`, weights in ``z``'s dtype.
+        initial_hidden: ``vec(Q₀)``, ``vec(Σ₀)``, ``vec(S₀)``.
+        state_scale: the network's units (6) or None.
+        z, updates, transition, is_init, init_state: ``[N, T, P, 4]``, ``[N, T, P]`` (which
+            points update), ``[N, T, 6, 6]``, ``[N, T]``, ``[N, T, 6]``.
+        state: the state to continue from (:data:`KALMANNET_STATE` keys, ``[N, d]``), or empty
+            where every track starts at the first step.
+        R, init_cov: ``[N, T, P, 4, 4]`` and the restart covariances ``[N, T, 6, 6]``: with
+            them, the covariances the gains imply are computed too.
+
+    Returns:
+        ``[N, T, ...]``: every state key, the prior state, ``"gains"`` ``[N, T, P, 6, 4]`` and
+        ``"residuals"`` ``[N, T, P, 4]`` (zero where a point does not update), as
+        ``KalmanNet._recurrence`` gives them step by step; with ``R``, the keys of
+        ``KalmanNet._covariance_outputs`` except the known-entries mask and the gain.
+    """
+    n, steps, points = z.shape[:3]
+    dtype, covariances = z.dtype, R is not None
+    parameters = dict(network.named_parameters())
+    weights = []
+    for block, name in _KALMANNET_WEIGHTS:
+        weight = parameters[f"{block}.{name}"].detach()
+        weights.append((weight.t() if (block, name) == ("fc2.2", "weight") else weight).contiguous())
+    inputs = {"z": z, "updates": updates, "transition": transition, "is_init": is_init, "init_state": init_state}
+    if covariances:
+        inputs.update(R=R, init_cov=init_cov)
+    inputs = {name: t.contiguous() for name, t in inputs.items()}
+    inputs.update(zip(("initial_q", "initial_sigma", "initial_s"), (t.to(dtype).contiguous() for t in initial_hidden)))
+    if state_scale is not None:
+        inputs["state_scale"] = state_scale.to(dtype).contiguous()
+    state_in = [_flat(state[k], n, d) for k, d in KALMANNET_STATE.items()] if state else []
+    state_out = {k: torch.empty(n, steps, d, dtype=dtype) for k, d in KALMANNET_STATE.items()}
+    empty = lambda *shape, dtype=dtype: torch.empty(n, steps, *shape, dtype=dtype)
+    out = {"prior_state": empty(6), "gain": empty(points, 6, 4), "residual": empty(points, 4)}
+    if covariances:
+        out.update(prior_cov=empty(6, 6), post_cov=empty(6, 6), innovation_cov=empty(points, 4, 4),
+                   log_likelihood=empty(points), covariance_valid=empty(dtype=torch.bool),
+                   innovation_valid=empty(points, dtype=torch.bool))
+    arguments = _KalmanNet(
+        n=n, steps=steps, points=points, has_state=int(bool(state)), threads=torch.get_num_threads(),
+        in_mult=network.fc5[0].out_features // 6, fc2_hidden=network.fc2[0].out_features, covariances=int(covariances),
+    )
+    for name, tensor in (*inputs.items(), *out.items()):
+        setattr(arguments, name, tensor.data_ptr())
+    for i, weight in enumerate(weights):
+        arguments.weights[i] = weight.data_ptr()
+    for i, (tensor, result) in enumerate(zip(state_in or [None] * len(state_out), state_out.values())):
+        arguments.state_in[i] = None if tensor is None else tensor.data_ptr()
+        arguments.state_out[i] = result.data_ptr()
+    getattr(_library(), f"kb_kalmannet_{str(dtype).removeprefix('torch.')}")(ctypes.byref(arguments))
+    result = {keys.PRIOR_STATE: out["prior_state"], **state_out, "gains": out["gain"], "residuals": out["residual"]}
+    if covariances:
+        result.update({
+            keys.PRIOR_COVARIANCE: out["prior_cov"], keys.POSTERIOR_COVARIANCE: out["post_cov"],
+            keys.INNOVATION_COVARIANCE: out["innovation_cov"], keys.INNOVATION_LOG_LIKELIHOOD: out["log_likelihood"],
+            keys.KALMANNET_COVARIANCE_VALID: out["covariance_valid"], keys.KALMANNET_INNOVATION_VALID: out["innovation_valid"],
         })
     return result

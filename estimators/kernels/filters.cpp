@@ -10,31 +10,11 @@
 // Lanes whose float32 posterior is not Cholesky-factorable are recomputed in float64 and cast
 // back, as the torch path's float64 fallback does. Threads split the blocks.
 
-#include <algorithm>
-#include <cmath>
-#include <cstdint>
-#include <limits>
-#include <type_traits>
-#include <thread>
-#include <vector>
+#include "simd.h"
 
 namespace {
 
-#if defined(__AVX512F__)
-constexpr int kVectorBytes = 64;
-#else
-constexpr int kVectorBytes = 32;
-#endif
 constexpr int kMaxModels = 8;
-constexpr int kMaxLanes = kVectorBytes / sizeof(float);
-constexpr double kLog2Pi = 1.8378770664093453;
-
-typedef float vfloat __attribute__((vector_size(kVectorBytes)));
-typedef double vdouble __attribute__((vector_size(kVectorBytes)));
-template <typename S> struct Simd;
-template <> struct Simd<float> { using V = vfloat; };
-template <> struct Simd<double> { using V = vdouble; };
-template <typename S> constexpr int lanes() { return kVectorBytes / sizeof(S); }
 
 enum Kind : int64_t { kConstantVelocity = 0, kConstantAcceleration = 1, kConstantTurn = 2 };
 
@@ -73,44 +53,6 @@ struct KbStep {
 }
 
 namespace {
-
-template <typename V> using Scalar = std::remove_cv_t<std::remove_reference_t<decltype(V{}[0])>>;
-template <typename V> constexpr int width() { return sizeof(V) / sizeof(Scalar<V>); }
-template <typename V> inline V splat(double value) { return V{} + Scalar<V>(value); }
-
-template <typename V, typename F> inline V lanewise(V x, F f) {
-  V out = {};
-  for (int l = 0; l < width<V>(); ++l) out[l] = f(x[l]);
-  return out;
-}
-template <typename V> inline V vsqrt(V x) { return lanewise(x, [](auto a) { return std::sqrt(a); }); }
-template <typename V> inline V vlog(V x) { return lanewise(x, [](auto a) { return std::log(a); }); }
-template <typename V> inline V vexp(V x) { return lanewise(x, [](auto a) { return std::exp(a); }); }
-template <typename V> inline V vmax(V a, V b) { return a > b ? a : b; }
-
-// Lane l of a block is track idx[l]; idx is padded to the full width by repeating its last
-// track, so every lane holds real, finite numbers. Stores write the first `count` lanes.
-struct Block {
-  const int64_t* idx;
-  int count;
-};
-
-template <typename V, typename IO> inline V load(const IO* base, int64_t stride, int64_t offset, Block b) {
-  V v;
-  for (int l = 0; l < width<V>(); ++l) v[l] = base[b.idx[l] * stride + offset];
-  return v;
-}
-template <typename V, typename IO> inline void store(IO* base, int64_t stride, int64_t offset, Block b, V v) {
-  for (int l = 0; l < b.count; ++l) base[b.idx[l] * stride + offset] = IO(v[l]);
-}
-template <typename V> inline auto load_flag(const uint8_t* base, int64_t stride, int64_t offset, Block b) {
-  V v;
-  for (int l = 0; l < width<V>(); ++l) v[l] = base[b.idx[l] * stride + offset] ? 1 : 0;
-  return v > 0;
-}
-template <typename M> inline void store_flag(uint8_t* base, int64_t stride, int64_t offset, Block b, M m) {
-  for (int l = 0; l < b.count; ++l) base[b.idx[l] * stride + offset] = m[l] != 0;
-}
 
 template <typename V> struct Gaussian {
   V x[6];
@@ -207,25 +149,6 @@ template <typename V> struct Innovation {
   V log_likelihood;
 };
 
-// Unrolled Cholesky L L^T = S (no pivoting), with the reciprocal pivots 1/L[j][j]; returns
-// the lanes whose every pivot is positive (a NaN pivot compares false).
-template <int D, typename V> inline auto cholesky(const V S[D][D], V L[D][D], V inverse_diagonal[D]) {
-  auto ok = V{} == V{};
-  for (int j = 0; j < D; ++j) {
-    V pivot = S[j][j];
-    for (int k = 0; k < j; ++k) pivot -= L[j][k] * L[j][k];
-    ok = ok & (pivot > 0);
-    L[j][j] = vsqrt(pivot);
-    inverse_diagonal[j] = splat<V>(1) / L[j][j];
-    for (int i = j + 1; i < D; ++i) {
-      V total = S[i][j];
-      for (int k = 0; k < j; ++k) total -= L[i][k] * L[j][k];
-      L[i][j] = total * inverse_diagonal[j];
-    }
-  }
-  return ok;
-}
-
 // One sequential update with one 4-D point where `valid` (Joseph form, Cholesky solves).
 template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4], const V R_in[4][4], M valid, Innovation<V>& out) {
   V R[4][4], L[4][4] = {}, K[6][4];
@@ -251,17 +174,9 @@ template <typename V, typename M> inline void update(Gaussian<V>& g, const V z[4
       K[i][a] = total * inverse_diagonal[a];
     }
   }
-  V residual[4], whitened[4], square = V{};
+  V residual[4];
   for (int a = 0; a < 4; ++a) residual[a] = z[a] - g.x[a];
-  for (int a = 0; a < 4; ++a) {
-    V total = residual[a];
-    for (int k = 0; k < a; ++k) total -= L[a][k] * whitened[k];
-    whitened[a] = total * inverse_diagonal[a];
-    square += whitened[a] * whitened[a];
-  }
-  // log det S = 2 sum log L_aa, two logs of pairs (a pair of float32 std's cannot underflow).
-  const V log_det = splat<V>(2) * (vlog(L[0][0] * L[1][1]) + vlog(L[2][2] * L[3][3]));
-  out.log_likelihood = valid ? splat<V>(-0.5) * (square + log_det + splat<V>(4 * kLog2Pi)) : V{};
+  out.log_likelihood = valid ? log_likelihood4(L, inverse_diagonal, residual) : V{};
   // (I - KH) P (I - KH)^T + K R K^T, with A = I - KH differing from I in its first 4 columns.
   V AP[6][6], KR[6][4];
   for (int i = 0; i < 6; ++i) {
@@ -503,27 +418,21 @@ template <typename S, typename IO> uint32_t imm_block(const KbStep& a, Block b) 
 
 template <typename IO, uint32_t (*Compute)(const KbStep&, Block), uint32_t (*Repair)(const KbStep&, Block)>
 int64_t run_tracks(const KbStep& a, int64_t begin, int64_t end) {
-  constexpr int L = lanes<IO>();
-  int64_t idx[kMaxLanes], repaired = 0;
-  for (int64_t start = begin; start < end; start += L) {
-    const int count = int(std::min<int64_t>(L, end - start));
-    for (int l = 0; l < L; ++l) idx[l] = start + std::min(l, count - 1);
-    uint32_t bad = Compute(a, Block{idx, count});
-    if (bad && Repair != nullptr && a.fallback) {
-      int64_t redo[kMaxLanes];
-      int n = 0;
-      for (int l = 0; l < count; ++l)
-        if (bad >> l & 1) redo[n++] = idx[l];
-      constexpr int wide = lanes<double>();
-      for (int s = 0; s < n; s += wide) {
-        int64_t chunk[kMaxLanes];
-        const int c = std::min(wide, n - s);
-        for (int l = 0; l < wide; ++l) chunk[l] = redo[s + std::min(l, c - 1)];
-        Repair(a, Block{chunk, c});
-      }
-      repaired += n;
-    }
-  }
+  int64_t repaired = 0;
+  for_each_block<lanes<IO>()>(begin, end, [&](Block b) {
+    const uint32_t bad = Compute(a, b);
+    if (!bad || Repair == nullptr || !a.fallback) return;
+    int64_t redo[kMaxLanes];
+    int n = 0;
+    for (int l = 0; l < b.count; ++l)
+      if (bad >> l & 1) redo[n++] = b.idx[l];
+    for_each_block<lanes<double>()>(0, n, [&](Block chunk) {
+      int64_t tracks[kMaxLanes];
+      for (int l = 0; l < lanes<double>(); ++l) tracks[l] = redo[chunk.idx[l]];
+      Repair(a, Block{tracks, chunk.count});
+    });
+    repaired += n;
+  });
   return repaired;
 }
 
@@ -531,20 +440,10 @@ template <typename IO, uint32_t (*Compute)(const KbStep&, Block), uint32_t (*Rep
 void run(KbStep& a) {
   constexpr int64_t kMinTracksPerThread = 2048;  // below this a thread costs more than it saves
   const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(a.threads, a.n / kMinTracksPerThread));
-  if (threads == 1) {
-    a.repaired = run_tracks<IO, Compute, Repair>(a, 0, a.n);
-    return;
-  }
-  constexpr int L = lanes<IO>();
-  const int64_t blocks = (a.n + L - 1) / L;
   std::vector<int64_t> repaired(threads, 0);
-  std::vector<std::thread> pool;
-  for (int64_t t = 1; t < threads; ++t)
-    pool.emplace_back([&, t] {
-      repaired[t] = run_tracks<IO, Compute, Repair>(a, std::min(a.n, blocks * t / threads * L), std::min(a.n, blocks * (t + 1) / threads * L));
-    });
-  repaired[0] = run_tracks<IO, Compute, Repair>(a, 0, std::min(a.n, blocks / threads * L));
-  for (auto& thread : pool) thread.join();
+  parallel_parts<lanes<IO>()>(a.n, threads, [&](int64_t part, int64_t begin, int64_t end) {
+    repaired[part] = run_tracks<IO, Compute, Repair>(a, begin, end);
+  });
   a.repaired = 0;
   for (auto value : repaired) a.repaired += value;
 }
@@ -552,7 +451,7 @@ void run(KbStep& a) {
 }  // namespace
 
 extern "C" {
-int64_t kb_abi_version() { return 1; }
+int64_t kb_abi_version() { return 2; }
 int64_t kb_max_models() { return kMaxModels; }
 void kb_kalman_step_float32(KbStep* a) { run<float, kalman_block<float, float>, kalman_block<double, float>>(*a); }
 void kb_kalman_step_float64(KbStep* a) { run<double, kalman_block<double, double>, nullptr>(*a); }

@@ -6,7 +6,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, keys, native, rollout
+from estimators import (
+    IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, Estimator, KalmanFilter, KalmanNet, OracleFilter, keys, native,
+    rollout,
+)
 from estimators.linalg import is_positive_definite
 from estimators.testing import random_sequence
 
@@ -52,17 +55,26 @@ def test_native_equals_torch_on_every_output(name, dtype):
             assert torch.equal(fused[key], reference[key]), key
 
 
-@pytest.fixture
-def spy(monkeypatch):
+def _count_calls(monkeypatch, name: str) -> list:
     calls = []
-    original = native.run_step
+    original = getattr(native, name)
 
     def counting(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(native, "run_step", counting)
+    monkeypatch.setattr(native, name, counting)
     return calls
+
+
+@pytest.fixture
+def spy(monkeypatch):
+    return _count_calls(monkeypatch, "run_step")
+
+
+@pytest.fixture
+def kalmannet_spy(monkeypatch):
+    return _count_calls(monkeypatch, "run_kalmannet")
 
 
 def test_gradients_take_the_torch_path(spy):
@@ -117,7 +129,7 @@ def test_float32_fallback_repairs_what_float32_cannot_represent():
 def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy):
     broken = tmp_path / "filters.cpp"
     broken.write_text("this is not C++\n")
-    monkeypatch.setattr(native, "SOURCE", broken)
+    monkeypatch.setattr(native, "SOURCES", (broken, *native.SOURCES[1:]))
     monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path / "cache"))
     native._library.cache_clear()
     try:
@@ -158,3 +170,84 @@ def test_one_step_forward_matches_with_state_in_the_tensordict():
             for key in fused.out_keys:
                 torch.testing.assert_close(a[key], b[key], rtol=1e-10, atol=1e-10)
             carried = a.select(*fused.state_keys)
+
+
+# KalmanNet: the kernel runs the whole recurrence and the implied covariances (inference only).
+
+def _kalmannet(dtype, **kwargs) -> KalmanNet:
+    torch.manual_seed(5)  # a random (not zero) initial gain, and units other than SI
+    return KalmanNet(zero_initial_gain=False, state_scale=[2.0, 2.0, 1.0, 1.0, 0.5, 0.5], **kwargs).to(dtype)
+
+
+def _assert_same_outputs(fused, reference, dtype):
+    assert set(fused.keys(True, True)) == set(reference.keys(True, True))
+    for key in reference.keys(True, True):
+        if reference[key].is_floating_point():
+            torch.testing.assert_close(fused[key], reference[key], **TOLERANCE[dtype], equal_nan=True, msg=lambda m: f"{key}: {m}")
+        else:
+            assert torch.equal(fused[key], reference[key]), key
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("path", ["run_sequence", "step-by-step", "carried-state", "no-covariances"])
+def test_kalmannet_kernel_equals_torch_on_every_output(path, dtype, kalmannet_spy):
+    """2-D batch, 3 points per step with masked ones, missed steps, resets mid-sequence."""
+    seq = _sequence(dtype)
+    fused, reference = _kalmannet(dtype), _kalmannet(dtype, native=False)
+    with torch.no_grad():
+        if path == "run_sequence":
+            outputs = [model.run_sequence(seq) for model in (fused, reference)]
+        elif path == "step-by-step":  # forward, one scan at a time
+            outputs = [Estimator.run_sequence(model, seq) for model in (fused, reference)]
+        elif path == "no-covariances":
+            outputs = [model.run_sequence(seq, covariances=False) for model in (fused, reference)]
+        else:  # truncated windows: the second continues from the first's last state
+            outputs = []
+            for model in (fused, reference):
+                first = model.run_sequence(seq[..., :10])
+                outputs.append(torch.cat([first, model.run_sequence(seq[..., 10:], state=first[..., -1])], -1))
+    assert kalmannet_spy, "the kernel did not run"
+    _assert_same_outputs(*outputs, dtype)
+
+
+def _constant_gain_kalmannet(gain, native=True) -> KalmanNet:
+    """A KalmanNet whose gain is ``gain`` whatever its inputs (FC2's output layer: zero weights, bias vec(K))."""
+    torch.manual_seed(0)
+    knet = KalmanNet(zero_initial_gain=True, native=native).double()
+    with torch.no_grad():
+        knet.gain_network.fc2[2].bias.copy_(torch.as_tensor(gain, dtype=torch.float64).flatten())
+    return knet
+
+
+@pytest.mark.parametrize("observed_gain", [
+    torch.eye(4),                                   # I - HK = 0: S does not exist
+    torch.eye(4) - torch.eye(4)[[1, 0, 3, 2]],      # I - HK a permutation: needs row pivoting
+    torch.eye(4) - torch.diag(torch.tensor([-1.0, 2.0, 0.5, 3.0])),  # an indefinite S
+], ids=["singular", "pivoting", "indefinite"])
+def test_kalmannet_kernel_implied_covariance_edge_cases_equal_torch(observed_gain, kalmannet_spy):
+    gain = torch.zeros(6, 4, dtype=torch.float64)
+    gain[:4], gain[4:] = observed_gain, 0.3
+    seq = random_sequence(batch=20, steps=6, n_points=2, dtype=torch.float64, seed=4)
+    with torch.no_grad():
+        fused = _constant_gain_kalmannet(gain).run_sequence(seq)
+        reference = _constant_gain_kalmannet(gain, native=False).run_sequence(seq)
+    assert len(kalmannet_spy) == 1
+    _assert_same_outputs(fused, reference, torch.float64)
+    updated = seq[keys.MEASUREMENT_MASK] & ~seq[keys.IS_INIT]
+    assert not fused[keys.KALMANNET_INNOVATION_VALID][updated].all(), "the case should make S invalid somewhere"
+
+
+def test_kalmannet_gradients_and_subclasses_take_the_torch_path(kalmannet_spy):
+    seq = random_sequence(batch=3, steps=5, n_points=2)
+    knet = KalmanNet()
+    out = knet.run_sequence(seq)
+    assert not kalmannet_spy and out[keys.POSTERIOR_STATE].requires_grad  # training
+    for model in (KalmanNet(native=False), type("Custom", (KalmanNet,), {})()):
+        with torch.no_grad():
+            model.run_sequence(seq)
+    assert not kalmannet_spy
+    with torch.inference_mode():
+        knet.run_sequence(seq)
+        rollout(knet, seq)
+        knet(seq[..., 0])
+    assert len(kalmannet_spy) == 3
