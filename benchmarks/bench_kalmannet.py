@@ -1,9 +1,10 @@
 """KalmanNet training and inference speed, against the reference implementation's numbers.
 
 Measures sequences per second for T = 100 at batch 32 and 256, with one and with four real
-points per step, training (forward, the paper's loss, backward, Adam step) and inference
-(``torch.inference_mode``, the schema's full output including the implied covariances),
-all in one run, and prints them beside the reference
+points per step, training (forward, the paper's loss, backward, Adam step; the torch path)
+and inference (``torch.inference_mode``, the schema's full output including the implied
+covariances; on the fused CPU kernel of :mod:`estimators.native` where it is built, and the
+torch path as ``infer_torch``), all in one run, and prints them beside the reference
 KalmanNet's numbers on this class of machine (DESIGN.md, "Speed") as ratios. The network's
 FLOP/s is printed beside a plain 2048³ float32 matmul and an FC2-shaped product measured in
 the same run, so the distance to the machine's limit is visible.
@@ -28,7 +29,7 @@ import time
 
 import torch
 
-from estimators import KalmanNet, keys
+from estimators import KalmanNet, keys, native
 from estimators.losses import distance_weighted_position_mse
 from estimators.testing import random_sequence
 
@@ -143,6 +144,8 @@ def sequence(batch: int, points: int, steps: int, seed: int):
 def bench(batches, points_list, steps: int, min_seconds: float, reference_style: bool = True) -> list[dict]:
     torch.manual_seed(0)
     knet = KalmanNet(validate=False)
+    knet_torch = KalmanNet(validate=False, native=False)  # the same weights, the torch path
+    knet_torch.load_state_dict(knet.state_dict())
     optimiser = torch.optim.Adam(knet.parameters(), lr=1e-4)
     per_update = network_flops_per_update(knet)
     rows = []
@@ -166,6 +169,10 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
                 with torch.inference_mode():
                     knet.run_sequence(seq, covariances=False)
 
+            def infer_torch():
+                with torch.inference_mode():
+                    knet_torch.run_sequence(seq)
+
             if points == 1 and reference_style:
                 ref_model = ReferenceStyleKalmanNet(knet.gain_network, knet.motion.transition(torch.tensor(0.1)))
                 y = seq[keys.MEASUREMENT_Z][:, :, 0]
@@ -183,10 +190,11 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
 
                 reference_fns = {"train": ref_train, "infer": ref_infer}
 
-            for mode, fn in (("train", train), ("infer", infer), ("infer_states", infer_states)):
+            reference_seconds = {}
+            for mode, fn in (("train", train), ("infer", infer), ("infer_states", infer_states), ("infer_torch", infer_torch)):
                 seconds = timed(fn, min_seconds, 3)
                 flops = (3 if mode == "train" else 1) * per_update * batch * steps * points
-                reference_mode = "infer" if mode == "infer_states" else mode
+                reference_mode = "train" if mode == "train" else "infer"
                 row = {
                     "mode": mode, "batch": batch, "points": points, "steps": steps,
                     "seconds_per_batch": seconds, "sequences_per_s": batch / seconds,
@@ -198,7 +206,9 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
                     row["ratio_vs_reference"] = row["sequences_per_s"] / reference
                     row["target_ratio"] = TARGET_RATIO[(reference_mode, batch)]
                 if points == 1 and reference_style:
-                    row["reference_style_same_run_sequences_per_s"] = batch / timed(reference_fns[reference_mode], min_seconds, 3)
+                    if reference_mode not in reference_seconds:  # once per configuration and mode
+                        reference_seconds[reference_mode] = timed(reference_fns[reference_mode], min_seconds, 3)
+                    row["reference_style_same_run_sequences_per_s"] = batch / reference_seconds[reference_mode]
                     row["ratio_vs_reference_style_same_run"] = row["sequences_per_s"] / row["reference_style_same_run_sequences_per_s"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -220,11 +230,13 @@ def main(argv=None) -> dict:
     print(json.dumps(peak), flush=True)
     rows = bench(args.batches, args.points, args.steps, args.min_seconds, not args.no_reference_style)
     result = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(), "torch": torch.__version__},
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "native_kernel": native.available()},
         "peak": peak, "results": rows,
     }
-    print("\nmatmul 2048³: %.0f GFLOP/s; FC2-shaped product b32/b256: %.0f/%.0f GFLOP/s" % (
-        peak["matmul_2048_gflops"], peak["fc2_shaped_b32_gflops"], peak["fc2_shaped_b256_gflops"]))
+    print("\nmatmul 2048³: %.0f GFLOP/s; FC2-shaped product b32/b256: %.0f/%.0f GFLOP/s; native kernel: %s" % (
+        peak["matmul_2048_gflops"], peak["fc2_shaped_b32_gflops"], peak["fc2_shaped_b256_gflops"],
+        "built" if native.available() else "unavailable (infer = torch path)"))
     print("mode          batch  P  seq/s  quoted-ref  ratio (target)  ref-style-same-run  ratio  GFLOP/s  %peak")
     for r in rows:
         ref = r.get("reference_sequences_per_s")
