@@ -181,9 +181,11 @@ class KalmanNet(Estimator):
             clusters: every training loss of the study's default data was non-finite (126 of
             126 steps skipped, measured), so nothing was ever learned.
         validate: check each step's inputs.
-        native: where no gradient is needed, on the CPU, run the recurrence on the fused
-            kernel of :mod:`estimators.native` (the same numbers up to rounding, several times
-            faster); training and other devices take the torch path.
+        native: on the CPU, run the recurrence on the fused kernels of :mod:`estimators.native`
+            (the same numbers up to rounding, several times faster): inference wherever no
+            gradient is needed, and training of the network's weights through
+            ``run_sequence(covariances=False)``; other devices, and gradients for anything else
+            (the inputs, the covariance outputs), take the torch path.
 
     Example:
         >>> import torch
@@ -280,6 +282,12 @@ class KalmanNet(Estimator):
         return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
                 and native.applicable(list(tensors), (), tuple(self.parameters())))
 
+    def _kernel_trains(self, tensors) -> bool:
+        """Whether :func:`estimators.native.train_kalmannet` can run a training pass: gradients
+        wanted for the network's weights and for nothing else (no input needs one)."""
+        return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork and torch.is_grad_enabled()
+                and any(p.requires_grad for p in self.gain_network.parameters()) and native.applicable(list(tensors), ()))
+
     def _kernel_recurrence(self, z, updates, transition, is_init, init_state, state, R=None, init_cov=None) -> dict:
         """The recurrence over ``[N, T, ...]`` sequences on the kernel: ``_recurrence``'s
         outputs stacked over time, and with ``R`` and ``init_cov`` those of
@@ -353,8 +361,13 @@ class KalmanNet(Estimator):
         init_state, init_cov, used = initial_estimate(z, R, mask, 1.0)
         updates = mask & ~(used & is_init[..., None])
         transition = self.motion.transition(torch.where(is_init, torch.ones_like(dt), dt))
-        if self._kernel_applies([z, R, dt, *carry.values()]):
+        tensors = [z, R, dt, transition, *carry.values()]
+        if self._kernel_applies(tensors):
             stacked = self._kernel_recurrence(z, updates, transition, is_init, init_state, carry, *((R, init_cov) if covariances else ()))
+        elif not covariances and self._kernel_trains(tensors):
+            initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
+            stacked = native.train_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, carry)
+            stacked[keys.INNOVATION_MASK] = updates
         else:
             stacked = self._loop_recurrence(z, updates, transition, is_init, init_state, carry)
         if "gains" in stacked:  # the covariance outputs, unless the kernel computed them

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <immintrin.h>
 #include <limits>
 #include <thread>
 #include <type_traits>
@@ -101,6 +102,22 @@ template <typename V> inline V log_likelihood4(const V L[4][4], const V inverse_
   const V log_det = splat<V>(2) * (vlog(L[0][0] * L[1][1]) + vlog(L[2][2] * L[3][3]));
   return splat<V>(-0.5) * (square + log_det + splat<V>(4 * kLog2Pi));
 }
+
+// A whole-vector store that bypasses the caches (no read for ownership), for large arrays
+// written now and read much later; `p` must be aligned to the vector. Call stream_fence()
+// before another thread reads them.
+template <typename V> inline void stream(void* p, V v) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(Scalar<V>) == 4) _mm512_stream_ps(static_cast<float*>(p), (__m512)v);
+  else _mm512_stream_pd(static_cast<double*>(p), (__m512d)v);
+#elif defined(__AVX__)
+  if constexpr (sizeof(Scalar<V>) == 4) _mm256_stream_ps(static_cast<float*>(p), (__m256)v);
+  else _mm256_stream_pd(static_cast<double*>(p), (__m256d)v);
+#else
+  std::memcpy(p, &v, sizeof(V));
+#endif
+}
+inline void stream_fence() { _mm_sfence(); }
 
 // Lane l of a block is track idx[l]; idx is padded to the full width by repeating its last
 // track, so every lane holds real, finite numbers. Stores write the first `count` lanes.

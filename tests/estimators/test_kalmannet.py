@@ -293,7 +293,9 @@ def test_run_sequence_equals_rollout_and_step_by_step():
     # Truncated windows carry the state exactly: the same filtering as one run.
     windows = [out for _, out in truncated_windows(knet, seq, window=5)]
     assert_same(torch.cat(windows, 1), reference, atol=1e-6)
-    # Without covariances (training): the same states, residuals and gains.
+    # Without covariances (training): the same states, residuals and gains. On the torch path,
+    # as the reference (the training kernel's own equality is in test_native.py).
+    knet.native = False
     lean = knet.run_sequence(seq, covariances=False)
     assert keys.POSTERIOR_COVARIANCE not in lean.keys(True)
     assert_same(lean, reference, [keys.POSTERIOR_STATE, keys.INNOVATION_RESIDUAL, keys.KALMANNET_GAIN, *HIDDEN], atol=1e-6)
@@ -401,8 +403,10 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread):
-    """Seeded short training on linear CA data with known noise (~15-40 s on this machine).
+@pytest.mark.parametrize("native", [True, False], ids=["kernel", "torch"])
+def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread, native):
+    """Seeded short training on linear CA data with known noise (~15-40 s on this machine
+    on the torch path, a few on the training kernel).
 
     The truth is the KF's model (CA, acceleration-increment std 0.5, fixed R), so the KF is
     optimal. Measured: gap 0.4 dB after 75 Adam steps, 0.1-0.3 dB after 150-450; with the
@@ -414,7 +418,7 @@ def test_learns_to_within_1p5_db_of_the_optimal_kalman_filter(one_thread):
     data = dict(steps=40, n_points=1, missed_probability=0.05)
     held_out = _with_known_noise(random_sequence(batch=256, seed=10_000, **data), seed=10_001)
     kf = KalmanFilter(motion=ConstantAcceleration(noise_std=0.5), initial_acceleration_std=1.0)
-    knet = KalmanNet(validate=False)
+    knet = KalmanNet(validate=False, native=native)
     with torch.no_grad():
         kf_db = _position_mse_db(rollout(kf, held_out)[keys.POSTERIOR_STATE], held_out)
         untrained_db = _position_mse_db(knet.run_sequence(held_out)[keys.POSTERIOR_STATE], held_out)

@@ -251,3 +251,69 @@ def test_kalmannet_gradients_and_subclasses_take_the_torch_path(kalmannet_spy):
         rollout(knet, seq)
         knet(seq[..., 0])
     assert len(kalmannet_spy) == 3
+
+
+# KalmanNet training: the kernel's adjoint recurrence against torch's autograd.
+
+def _training_gradients(model, seq):
+    from estimators.losses import distance_weighted_position_mse
+
+    out = model.run_sequence(seq, covariances=False)
+    # Every differentiable output in the loss: states, prior, gains, residuals, hidden states, memory.
+    loss = distance_weighted_position_mse(out[keys.POSTERIOR_STATE], seq[keys.TARGET_STATE], seq[keys.TARGET_RANGE])
+    loss = loss + 0.1 * out[keys.KALMANNET_HIDDEN_Q].square().mean() + 0.2 * out[keys.KALMANNET_HIDDEN_SIGMA].mean()
+    loss = loss + 0.3 * out[keys.KALMANNET_HIDDEN_S].mean() + 0.01 * out[keys.KALMANNET_GAIN].sum()
+    loss = loss + 0.02 * out[keys.PRIOR_STATE].sum() + 0.03 * out[keys.INNOVATION_RESIDUAL].sum()
+    loss = loss + 0.04 * out[keys.KALMANNET_PREVIOUS_POSTERIOR].sum() + 0.05 * out[keys.KALMANNET_LAST_PRIOR].sum()
+    model.zero_grad()
+    loss.backward()
+    return out, {name: p.grad for name, p in model.gain_network.named_parameters()}
+
+
+@pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried-state"])
+def test_kalmannet_training_kernel_gradients_equal_autograd(carried, monkeypatch):
+    """float64, 2-D batch, 3 points with masked ones, missed steps, resets, units other than SI."""
+    calls = _count_calls(monkeypatch, "train_kalmannet")
+    seq = _sequence(torch.float64)
+    state = None
+    if carried:
+        with torch.no_grad():
+            state = _kalmannet(torch.float64, native=False).run_sequence(seq[..., :6])[..., -1]
+        seq = seq[..., 6:]
+    results = []
+    for native_flag in (True, False):
+        model = _kalmannet(torch.float64, native=native_flag)
+        if carried:
+            model.run_sequence = (lambda m: lambda s, covariances: KalmanNet.run_sequence(m, s, state=state, covariances=covariances))(model)
+        results.append(_training_gradients(model, seq))
+    assert len(calls) == 1, "the training kernel did not run (or ran for the reference)"
+    (fused_out, fused_grads), (reference_out, reference_grads) = results
+    for key in (keys.POSTERIOR_STATE, keys.PRIOR_STATE, keys.KALMANNET_GAIN, keys.KALMANNET_HIDDEN_S):
+        torch.testing.assert_close(fused_out[key], reference_out[key], rtol=1e-9, atol=1e-9)
+    for name, reference in reference_grads.items():
+        assert reference is not None and reference.abs().max() > 0, name
+        torch.testing.assert_close(fused_grads[name], reference, rtol=1e-8, atol=1e-10, msg=lambda m: f"{name}: {m}")
+
+
+def test_kalmannet_training_kernel_float32_is_as_accurate_as_autograd():
+    """Against float64 autograd, the float32 kernel's gradients err no more than float32 autograd's."""
+    seq64 = _sequence(torch.float64)
+    seq32 = seq64.apply(lambda t: t.float() if t.is_floating_point() else t)
+    _, truth = _training_gradients(_kalmannet(torch.float64, native=False), seq64)
+    _, kernel = _training_gradients(_kalmannet(torch.float32), seq32)
+    _, torch32 = _training_gradients(_kalmannet(torch.float32, native=False), seq32)
+    error = lambda grads: max(((grads[n].double() - g).abs().max() / g.abs().max()).item() for n, g in truth.items())
+    assert error(kernel) < max(1e-4, 2 * error(torch32))
+
+
+def test_kalmannet_training_kernel_only_where_only_weights_need_gradients(monkeypatch):
+    calls = _count_calls(monkeypatch, "train_kalmannet")
+    seq = random_sequence(batch=3, steps=5, n_points=2)
+    KalmanNet().run_sequence(seq)  # covariance outputs wanted: the torch path
+    needs_grad = seq.clone()
+    needs_grad[keys.MEASUREMENT_Z] = needs_grad[keys.MEASUREMENT_Z].requires_grad_(True)
+    out = KalmanNet().run_sequence(needs_grad, covariances=False)  # a gradient for z: the torch path
+    out[keys.POSTERIOR_STATE].sum().backward()
+    assert needs_grad[keys.MEASUREMENT_Z].grad is not None and not calls
+    KalmanNet().run_sequence(seq, covariances=False)
+    assert len(calls) == 1
