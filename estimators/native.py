@@ -107,17 +107,18 @@ class _KalmanNet(ctypes.Structure):
                                                       "log_likelihood", "covariance_valid", "innovation_valid", "tape")]
     _fields_ += [("n_pad", ctypes.c_int64), ("tape_offsets", ctypes.c_void_p), ("grad_state", ctypes.c_void_p * len(KALMANNET_STATE))]
     _fields_ += [(name, ctypes.c_void_p) for name in ("grad_prior", "grad_gain", "grad_residual")]
+    _fields_ += [("grad_fc2", ctypes.c_void_p * 4)]
 
 
-def _tape_layout(in_mult: int, fc2_hidden: int) -> dict:
+def _tape_layout(in_mult: int) -> dict:
     """The training tape's fields (enum KbTape in kalmannet.cpp, same order) and their rows."""
     wide, s_width = 6 * in_mult, 16 + 8 * in_mult
     rows = {
         "f4": 6, "f3": 6, "f12": 8, "norms": 3, "a5": wide, "h_q": 36, "gates_q": 144, "sigma_in": 36 + wide, "h_sigma": 36,
-        "gates_sigma": 144, "s_in": s_width, "h_s": 16, "gates_s": 64, "fc2_in": 52, "hidden": fc2_hidden, "fc3_in": 40,
+        "gates_sigma": 144, "s_in": s_width, "h_s": 16, "gates_s": 64, "fc2_in": 52, "fc3_in": 40,
         "fc4_in": 72, "h_sigma_new": 36,
         "d5": wide, "dgi_q": 108, "dgh_q": 108, "d6": wide, "dgi_sigma": 108, "dgh_sigma": 108, "d1": 16, "d7": 8 * in_mult,
-        "dgi_s": 48, "dgh_s": 48, "d2a": fc2_hidden, "d2b": 24, "d3": 36, "d4": 36,
+        "dgi_s": 48, "dgh_s": 48, "d2b": 24, "d3": 36, "d4": 36,
     }
     layout, offset = {}, 0
     for name, count in rows.items():
@@ -127,12 +128,13 @@ def _tape_layout(in_mult: int, fc2_hidden: int) -> dict:
 
 
 # Where each weight's gradient comes from: (delta field, input field, input rows) for a
-# weight, (delta field,) for a bias; in the order of _KALMANNET_WEIGHTS.
+# weight, (delta field,) for a bias, (index into the kernel's grad_fc2,) for FC2's; in the
+# order of _KALMANNET_WEIGHTS.
 _GRADIENTS = (
     ("d5", "f4"), ("d5",), ("dgi_q", "a5"), ("dgh_q", "h_q"), ("dgi_q",), ("dgh_q",), ("d6", "f3"), ("d6",),
     ("dgi_sigma", "sigma_in"), ("dgh_sigma", "h_sigma"), ("dgi_sigma",), ("dgh_sigma",), ("d1", "fc2_in", 36), ("d1",),
-    ("d7", "f12"), ("d7",), ("dgi_s", "s_in"), ("dgh_s", "h_s"), ("dgi_s",), ("dgh_s",), ("d2a", "fc2_in"), ("d2a",),
-    ("d2b", "hidden"), ("d2b",), ("d3", "fc3_in"), ("d3",), ("d4", "fc4_in"), ("d4",),
+    ("d7", "f12"), ("d7",), ("dgi_s", "s_in"), ("dgh_s", "h_s"), ("dgi_s",), ("dgh_s",), (0,), (1,), (2,), (3,),
+    ("d3", "fc3_in"), ("d3",), ("d4", "fc4_in"), ("d4",),
 )
 
 
@@ -179,7 +181,7 @@ def _build() -> ctypes.CDLL:
     if library.kb_abi_version() != ABI_VERSION:
         raise RuntimeError(f"{target}: ABI version {library.kb_abi_version()}, expected {ABI_VERSION}")
     library.kb_kalmannet_tape_fields.restype = ctypes.c_int64
-    if library.kb_kalmannet_weights() != len(_KALMANNET_WEIGHTS) or library.kb_kalmannet_tape_fields() != len(_tape_layout(5, 2080)):
+    if library.kb_kalmannet_weights() != len(_KALMANNET_WEIGHTS) or library.kb_kalmannet_tape_fields() != len(_tape_layout(5)):
         raise RuntimeError(f"{target}: KalmanNet weights or tape fields differ from native.py's")
     for name, arguments in (("kb_kalman_step", _Step), ("kb_imm_step", _Step), ("kb_kalmannet", _KalmanNet),
                             ("kb_kalmannet_backward", _KalmanNet)):
@@ -327,7 +329,8 @@ def _kalmannet_weights(network) -> list[Tensor]:
     return weights
 
 
-def _kalmannet_call(kernel: str, network, tensors: dict, state_in: list, state_out: list, grad_state: list = (), **sizes) -> None:
+def _kalmannet_call(kernel: str, network, tensors: dict, state_in: list, state_out: list, grad_state: list = (),
+                    grad_fc2: list = (), **sizes) -> None:
     """Fill struct KbKalmanNet from ``tensors`` (by field name; None stays null) and call
     ``kernel``; the tensors must stay alive for the call (the caller holds them)."""
     arguments = _KalmanNet(threads=torch.get_num_threads(), in_mult=network.fc5[0].out_features // 6,
@@ -337,7 +340,8 @@ def _kalmannet_call(kernel: str, network, tensors: dict, state_in: list, state_o
             setattr(arguments, name, tensor.data_ptr())
     for i, weight in enumerate(tensors["weights"]):
         arguments.weights[i] = weight.data_ptr()
-    for array, values in ((arguments.state_in, state_in), (arguments.state_out, state_out), (arguments.grad_state, grad_state)):
+    for array, values in ((arguments.state_in, state_in), (arguments.state_out, state_out), (arguments.grad_state, grad_state),
+                          (arguments.grad_fc2, grad_fc2)):
         for i, tensor in enumerate(values):
             array[i] = None if tensor is None else tensor.data_ptr()
     getattr(_library(), f"{kernel}_{str(tensors['z'].dtype).removeprefix('torch.')}")(ctypes.byref(arguments))
@@ -411,7 +415,7 @@ def run_kalmannet(
 
 
 def _tape_offsets(network) -> Tensor:
-    layout = _tape_layout(network.fc5[0].out_features // 6, network.fc2[0].out_features)
+    layout = _tape_layout(network.fc5[0].out_features // 6)
     offsets = [offset for offset, _ in layout.values()]
     return torch.tensor([*offsets, offsets[-1] + list(layout.values())[-1][1]], dtype=torch.int64)
 
@@ -465,7 +469,7 @@ class _KalmanNetSequence(torch.autograd.Function):
         n, steps, points = inputs["z"].shape[:3]
         lanes = 64 // inputs["z"].element_size()  # one AVX-512 register; a multiple of the AVX2 one
         n_pad = -(-n // lanes) * lanes
-        layout = _tape_layout(network.fc5[0].out_features // 6, network.fc2[0].out_features)
+        layout = _tape_layout(network.fc5[0].out_features // 6)
         rows = sum(count for _, count in layout.values())
         tape = _TapeBuffer(rows, steps * points * n_pad, inputs["z"].dtype)
         out = run_kalmannet(network, **inputs, tape=tape.matrix)
@@ -488,7 +492,9 @@ class _KalmanNetSequence(torch.autograd.Function):
                    "grad_residual": as_input(grad["residuals"]), "weights": _kalmannet_weights(network)}
         # z is the measurement itself: no gradient reaches it, nor anything through it.
         grad_state = [as_input(grad[k]) if k != keys.KALMANNET_LAST_MEASUREMENT else None for k in KALMANNET_STATE]
-        _kalmannet_call("kb_kalmannet_backward", network, tensors, [], [], grad_state, n=n, steps=steps, points=points,
+        fc2_hidden, fc2_out = network.fc2[0], network.fc2[2]
+        grad_fc2 = [torch.empty_like(t, dtype=dtype) for t in (fc2_hidden.weight, fc2_hidden.bias, fc2_out.weight, fc2_out.bias)]
+        _kalmannet_call("kb_kalmannet_backward", network, tensors, [], [], grad_state, grad_fc2, n=n, steps=steps, points=points,
                         has_state=int(bool(inputs["state"])), n_pad=tape.matrix.shape[1] // (steps * points))
         field = lambda name, rows=None: tape.matrix[layout[name][0]:layout[name][0] + (rows or layout[name][1])]
         ones = torch.ones(tape.matrix.shape[1], dtype=dtype)
@@ -496,6 +502,8 @@ class _KalmanNetSequence(torch.autograd.Function):
         for (block, name), source, needed in zip(_KALMANNET_WEIGHTS, _GRADIENTS, ctx.needs_input_grad[2:]):
             if not needed:
                 weight_grads.append(None)
+            elif isinstance(source[0], int):
+                weight_grads.append(grad_fc2[source[0]])
             elif len(source) == 1:
                 weight_grads.append(field(source[0]) @ ones)
             else:  # delta Xᵀ, the factor with fewer rows first (MKL is faster that way round, measured)

@@ -39,12 +39,15 @@ enum KbState : int { kPosterior, kHiddenQ, kHiddenSigma, kHiddenS, kLastPosterio
 // track) of a sequence padded to whole blocks, u = (t P + p) n_pad + track; the backward
 // reads it and the output gradients (grad_*, null where zero) and writes the deltas of every
 // layer's pre-activations into the tape's last fields, zero where a point did not update.
-// The weight gradients are then products delta X^T over all columns (done by the caller).
+// The weight gradients are then products delta X^T over all columns (done by the caller),
+// except FC2's: its 2080 hidden values per update are recomputed in the backward and its
+// gradients accumulated there (grad_fc2: hidden weight, hidden bias, output weight, output
+// bias, torch layouts), which saves writing and reading two rows of 2080 per column.
 enum KbTape : int {
   kTapeF4, kTapeF3, kTapeF12, kTapeNorms, kTapeA5, kTapeHq, kTapeGatesQ, kTapeSigmaIn, kTapeHsigma, kTapeGatesSigma,
-  kTapeSIn, kTapeHs, kTapeGatesS, kTapeFc2In, kTapeHidden, kTapeFc3In, kTapeFc4In, kTapeHsigmaNew,
+  kTapeSIn, kTapeHs, kTapeGatesS, kTapeFc2In, kTapeFc3In, kTapeFc4In, kTapeHsigmaNew,
   kTapeD5, kTapeDgiQ, kTapeDghQ, kTapeD6, kTapeDgiSigma, kTapeDghSigma, kTapeD1, kTapeD7, kTapeDgiS, kTapeDghS,
-  kTapeD2a, kTapeD2b, kTapeD3, kTapeD4, kTapeFields
+  kTapeD2b, kTapeD3, kTapeD4, kTapeFields
 };
 
 struct KbKalmanNet {
@@ -62,6 +65,7 @@ struct KbKalmanNet {
   const int64_t* tape_offsets;  // [kTapeFields + 1]
   const void* grad_state[kStates];
   const void *grad_prior, *grad_gain, *grad_residual;
+  void* grad_fc2[4];
 };
 }
 
@@ -197,8 +201,7 @@ template <typename S> struct TapeSlot {
 
 // GainNetwork.forward on the features in ws, the hidden states in ws.state; the candidate
 // h_Q, h_Σ, h_S land in ws.sigma_in[0:36], ws.new_hidden_sigma, ws.fc2_in[36:52].
-template <typename V, typename S, typename M>
-inline void gain_network(const Network<S>& net, Workspace<V>& ws, V gain[kGain], const TapeSlot<S>* slot, M keep) {
+template <typename V, typename S> inline void gain_network(const Network<S>& net, Workspace<V>& ws, V gain[kGain]) {
   const auto& w = net.w;
   const int wide = kM * net.in_mult;
   V* new_hidden_q = ws.sigma_in.data();
@@ -221,8 +224,6 @@ inline void gain_network(const Network<S>& net, Workspace<V>& ws, V gain[kGain],
   for (int start = 0; start < net.fc2_hidden; start += kChunk) {
     const int count = std::min(kChunk, net.fc2_hidden - start);
     dense<true>(w[kFc2HiddenW] + start * fc2_in, w[kFc2HiddenB] + start, fc2_in, count, ws.fc2_in, ws.hidden.data());
-    if (slot != nullptr)
-      for (int j = 0; j < count; ++j) slot->put(kTapeHidden, start + j, keep, ws.hidden[j]);
     const S* out_weight = w[kFc2OutWT] + start * kGain;
     for (int j = 0; j < count; ++j) {
       const V h = ws.hidden[j];
@@ -495,7 +496,7 @@ template <typename S, typename V> void kalmannet_block(const KbKalmanNet& a, con
       ws.norms[1] = normalise(ws.features_f3, kM);
       ws.norms[2] = normalise(ws.features_f4, kM);
       const TapeSlot<S> slot{tape, (t * P + p) * a.n_pad + b.idx[0], b.count};
-      gain_network(net, ws, gain, tape.base ? &slot : nullptr, valid);
+      gain_network(net, ws, gain);
       if (tape.base) record_forward(net, ws, slot, valid);
       if (scale != nullptr)  // K = D K~ D_H^-1, physical units
         for (int i = 0; i < kM; ++i)
@@ -605,11 +606,64 @@ template <typename V> struct BackwardWorkspace {
   std::vector<V> sigma_in, s_in, a5, d_sigma_in, d_s_in, d_wide, dgi, dgh, hidden, d_hidden;
 };
 
+
+// FC2's weight gradients of one thread. An update contributes sum over lanes l of
+// d_hidden[j][l] x[l][:] to hidden-weight row j (its bias as column 52: x[l][52] = 1) and
+// hidden[j][l] d_gain[l][:] to output-weight column j: the lanes' inputs are transposed once
+// per update, then every product broadcasts one lane of a delta against a row of them, four
+// rows of the gradient in registers at a time.
+template <typename V> struct Fc2Gradient {
+  using S = Scalar<V>;
+  static constexpr int L = width<V>();
+  static constexpr int kIn = kM * kM + kN * kN, kInVectors = (kIn + 1 + L - 1) / L, kOutVectors = (kGain + L - 1) / L;
+  explicit Fc2Gradient(int hidden) : hidden_weight(size_t(hidden) * kInVectors), out_weight(size_t(hidden) * kOutVectors), out_bias(kGain, 0) {}
+  void transpose_inputs(const V* x, int n_in, const V* d_gain, decltype(V{} > V{}) kept) {
+    for (int l = 0; l < L; ++l) {
+      S* row = reinterpret_cast<S*>(inputs[l]);
+      S* delta = reinterpret_cast<S*>(deltas[l]);
+      for (int k = 0; k < kInVectors * L; ++k) row[k] = k < n_in ? x[k][l] : k == n_in && kept[l] ? S(1) : S(0);
+      for (int i = 0; i < kOutVectors * L; ++i) delta[i] = i < kGain ? d_gain[i][l] : S(0);
+    }
+    for (int i = 0; i < kGain; ++i)
+      for (int l = 0; l < L; ++l) out_bias[i] += d_gain[i][l];
+  }
+  template <int R, int C> static inline void outer(V* rows, const V* coefficient, const V (*x)[C]) {
+    V acc[R][C];
+    for (int r = 0; r < R; ++r)
+      for (int c = 0; c < C; ++c) acc[r][c] = rows[r * C + c];
+    for (int l = 0; l < L; ++l) {
+      V xl[C];
+      for (int c = 0; c < C; ++c) xl[c] = x[l][c];
+#pragma GCC unroll 4
+      for (int r = 0; r < R; ++r) {
+        const S s = coefficient[r][l];
+        for (int c = 0; c < C; ++c) acc[r][c] += s * xl[c];
+      }
+    }
+    for (int r = 0; r < R; ++r)
+      for (int c = 0; c < C; ++c) rows[r * C + c] = acc[r][c];
+  }
+  void accumulate(int start, int count, const V* hidden, const V* d_hidden) {
+    int j = 0;
+    for (; j + 4 <= count; j += 4) {
+      outer<4, kInVectors>(&hidden_weight[size_t(start + j) * kInVectors], d_hidden + j, inputs);
+      outer<4, kOutVectors>(&out_weight[size_t(start + j) * kOutVectors], hidden + j, deltas);
+    }
+    for (; j < count; ++j) {
+      outer<1, kInVectors>(&hidden_weight[size_t(start + j) * kInVectors], d_hidden + j, inputs);
+      outer<1, kOutVectors>(&out_weight[size_t(start + j) * kOutVectors], hidden + j, deltas);
+    }
+  }
+  std::vector<V> hidden_weight, out_weight;  // [hidden][kInVectors], [hidden][kOutVectors], zero-initialised
+  std::vector<S> out_bias;
+  V inputs[L][kInVectors], deltas[L][kOutVectors];
+};
+
 // GainNetwork's backward for one update. In: the adjoints of the gain (network units) and of
 // the new h_Q, h_Σ, h_S (bw.adjoint); out: those of the old hidden states (bw.adjoint) and
 // of the normalised features F2, F3, F4. Every layer's delta goes to the tape.
 template <typename V, typename S, typename M>
-inline void gain_network_backward(const Network<S>& net, BackwardWorkspace<V>& bw, const TapeSlot<S>& slot, M keep,
+inline void gain_network_backward(const Network<S>& net, BackwardWorkspace<V>& bw, Fc2Gradient<V>& grad, const TapeSlot<S>& slot, M keep,
                                   const V gain_bar[kGain], V f2_bar[kN], V f3_bar[kM], V f4_bar[kM]) {
   const auto& w = net.w;
   const int wide = kM * net.in_mult, s_width = kN * kN + 2 * kN * net.in_mult, fc2_in = kM * kM + kN * kN;
@@ -628,13 +682,19 @@ inline void gain_network_backward(const Network<S>& net, BackwardWorkspace<V>& b
   dense_backward<false>(w[kFc3W], kN * kN + kGain, kM * kM, bw.d3, bw.d_fc3_in);
   for (int i = 0; i < kGain; ++i) bw.d_gain[i] = gain_bar[i] + bw.d_fc3_in[kN * kN + i];
   slot.put_rows(kTapeD2b, kGain, keep, bw.d_gain);
-  // FC2, a chunk of its hidden layer at a time (the hidden values come from the tape).
+  // FC2, a chunk of its hidden layer at a time: the hidden values recomputed from its input,
+  // its weight gradients accumulated here (lanes summed by accumulate_outer).
+  slot.get_rows(kTapeFc2In, fc2_in, bw.fc2_in);
+  const auto kept = keep & slot.template real<V>();
+  for (int i = 0; i < kGain; ++i) bw.d_gain[i] = kept ? bw.d_gain[i] : V{};
+  grad.transpose_inputs(bw.fc2_in, fc2_in, bw.d_gain, kept);
   for (int start = 0; start < net.fc2_hidden; start += kChunk) {
     const int count = std::min(kChunk, net.fc2_hidden - start);
+    dense<true>(w[kFc2HiddenW] + start * fc2_in, w[kFc2HiddenB] + start, fc2_in, count, bw.fc2_in, bw.hidden.data());
     dense<false>(w[kFc2OutWT] + start * kGain, static_cast<const S*>(nullptr), kGain, count, bw.d_gain, bw.d_hidden.data());
-    for (int j = 0; j < count; ++j) bw.hidden[j] = slot.template get<V>(kTapeHidden, start + j);
+    for (int j = 0; j < count; ++j) bw.hidden[j] = kept ? bw.hidden[j] : V{};
     relu_backward(bw.hidden.data(), bw.d_hidden.data(), bw.d_hidden.data(), count);
-    for (int j = 0; j < count; ++j) slot.put(kTapeD2a, start + j, keep, bw.d_hidden[j]);
+    grad.accumulate(start, count, bw.hidden.data(), bw.d_hidden.data());
     if (start == 0)
       dense_backward<false>(w[kFc2HiddenW], fc2_in, count, bw.d_hidden.data(), bw.d_fc2_in);
     else
@@ -684,7 +744,8 @@ template <typename V, typename S> inline void add_gradient(const void* grad, int
   if (grad != nullptr) into += load<V>(static_cast<const S*>(grad), stride, offset, b);
 }
 
-template <typename S, typename V> void kalmannet_backward_block(const KbKalmanNet& a, const Network<S>& net, BackwardWorkspace<V>& bw, Block b) {
+template <typename S, typename V>
+void kalmannet_backward_block(const KbKalmanNet& a, const Network<S>& net, BackwardWorkspace<V>& bw, Fc2Gradient<V>& grad, Block b) {
   const int64_t T = a.steps, P = a.points;
   const S* scale = static_cast<const S*>(a.state_scale);
   const Tape<S> tape(a);
@@ -722,7 +783,7 @@ template <typename S, typename V> void kalmannet_backward_block(const KbKalmanNe
       V saved[kStates][kM * kM];  // masked lanes keep their adjoints
       std::memcpy(saved, adjoint, sizeof(saved));
       V f2n_bar[kN], f3n_bar[kM], f4n_bar[kM], f_bar[kM], norms[3], features[kM];
-      gain_network_backward(net, bw, slot, valid, gain_bar, f2n_bar, f3n_bar, f4n_bar);
+      gain_network_backward(net, bw, grad, slot, valid, gain_bar, f2n_bar, f3n_bar, f4n_bar);
       slot.get_rows(kTapeNorms, 3, norms);
       for (int j = 0; j < kN; ++j) features[j] = slot.template get<V>(kTapeF12, kN + j);
       normalise_backward(features, norms[0], f2n_bar, f_bar, kN);
@@ -776,13 +837,41 @@ template <typename S> void run_kalmannet(const KbKalmanNet& a) {
 
 template <typename S> void run_kalmannet_backward(const KbKalmanNet& a) {
   using V = typename Simd<S>::V;
+  using Gradient = Fc2Gradient<V>;
   constexpr int L = lanes<S>();
   const Network<S> net(a);
-  parallel_parts<L>(a.n, a.threads, [&](int64_t, int64_t begin, int64_t end) {
+  const int64_t parts = std::max<int64_t>(1, std::min<int64_t>(a.threads, (a.n + L - 1) / L));
+  std::vector<Gradient> grads;
+  grads.reserve(parts);
+  for (int64_t part = 0; part < parts; ++part) grads.emplace_back(net.fc2_hidden);
+  parallel_parts<L>(a.n, parts, [&](int64_t part, int64_t begin, int64_t end) {
     BackwardWorkspace<V> bw(net.in_mult);
-    for_each_block<L>(begin, end, [&](Block b) { kalmannet_backward_block<S>(a, net, bw, b); });
+    for_each_block<L>(begin, end, [&](Block b) { kalmannet_backward_block<S>(a, net, bw, grads[part], b); });
     stream_fence();
   });
+  // The threads' FC2 gradients, summed into torch's layouts.
+  S* hidden_weight = static_cast<S*>(a.grad_fc2[0]);
+  S* hidden_bias = static_cast<S*>(a.grad_fc2[1]);
+  S* out_weight = static_cast<S*>(a.grad_fc2[2]);
+  S* out_bias = static_cast<S*>(a.grad_fc2[3]);
+  constexpr int in = Gradient::kIn;
+  for (int j = 0; j < net.fc2_hidden; ++j) {
+    for (int k = 0; k <= in; ++k) {
+      S total = 0;
+      for (const auto& g : grads) total += reinterpret_cast<const S*>(&g.hidden_weight[size_t(j) * Gradient::kInVectors])[k];
+      (k < in ? hidden_weight[j * in + k] : hidden_bias[j]) = total;
+    }
+    for (int i = 0; i < kGain; ++i) {
+      S total = 0;
+      for (const auto& g : grads) total += reinterpret_cast<const S*>(&g.out_weight[size_t(j) * Gradient::kOutVectors])[i];
+      out_weight[i * net.fc2_hidden + j] = total;
+    }
+  }
+  for (int i = 0; i < kGain; ++i) {
+    S total = 0;
+    for (const auto& g : grads) total += g.out_bias[i];
+    out_bias[i] = total;
+  }
 }
 
 }  // namespace
