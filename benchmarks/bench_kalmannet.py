@@ -1,10 +1,11 @@
 """KalmanNet training and inference speed, against the reference implementation's numbers.
 
 Measures sequences per second for T = 100 at batch 32 and 256, with one and with four real
-points per step, training (forward, the paper's loss, backward, Adam step; the torch path)
-and inference (``torch.inference_mode``, the schema's full output including the implied
-covariances; on the fused CPU kernel of :mod:`estimators.native` where it is built, and the
-torch path as ``infer_torch``), all in one run, and prints them beside the reference
+points per step, training (forward, the paper's loss, backward, Adam step) and inference
+(``torch.inference_mode``, the schema's full output including the implied covariances), both
+on the fused CPU kernels of :mod:`estimators.native` where they are built and on the torch
+path (``train_torch``, ``infer_torch``, the same weights), all in one run, and prints them
+beside the reference
 KalmanNet's numbers on this class of machine (DESIGN.md, "Speed") as ratios. The network's
 FLOP/s is printed beside a plain 2048³ float32 matmul and an FC2-shaped product measured in
 the same run, so the distance to the machine's limit is visible.
@@ -147,19 +148,23 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
     knet_torch = KalmanNet(validate=False, native=False)  # the same weights, the torch path
     knet_torch.load_state_dict(knet.state_dict())
     optimiser = torch.optim.Adam(knet.parameters(), lr=1e-4)
+    optimiser_torch = torch.optim.Adam(knet_torch.parameters(), lr=1e-4)
     per_update = network_flops_per_update(knet)
     rows = []
     for points in points_list:
         for batch in batches:
             seq = sequence(batch, points, steps, seed=batch + points)
 
-            def train():
+            def train(model=knet, optimiser=optimiser):
                 # A state loss needs no covariances (run_sequence(covariances=False)).
-                out = knet.run_sequence(seq, covariances=False)
+                out = model.run_sequence(seq, covariances=False)
                 loss = distance_weighted_position_mse(out[keys.POSTERIOR_STATE], seq[keys.TARGET_STATE], seq[keys.TARGET_RANGE])
                 loss.backward()
                 optimiser.step()
                 optimiser.zero_grad(set_to_none=True)
+
+            def train_torch():
+                train(knet_torch, optimiser_torch)
 
             def infer():
                 with torch.inference_mode():
@@ -191,10 +196,12 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
                 reference_fns = {"train": ref_train, "infer": ref_infer}
 
             reference_seconds = {}
-            for mode, fn in (("train", train), ("infer", infer), ("infer_states", infer_states), ("infer_torch", infer_torch)):
+            modes = (("train", train), ("train_torch", train_torch), ("infer", infer), ("infer_states", infer_states),
+                     ("infer_torch", infer_torch))
+            for mode, fn in modes:
                 seconds = timed(fn, min_seconds, 3)
-                flops = (3 if mode == "train" else 1) * per_update * batch * steps * points
-                reference_mode = "train" if mode == "train" else "infer"
+                reference_mode = "train" if mode.startswith("train") else "infer"
+                flops = (3 if reference_mode == "train" else 1) * per_update * batch * steps * points
                 row = {
                     "mode": mode, "batch": batch, "points": points, "steps": steps,
                     "seconds_per_batch": seconds, "sequences_per_s": batch / seconds,
@@ -236,7 +243,7 @@ def main(argv=None) -> dict:
     }
     print("\nmatmul 2048³: %.0f GFLOP/s; FC2-shaped product b32/b256: %.0f/%.0f GFLOP/s; native kernel: %s" % (
         peak["matmul_2048_gflops"], peak["fc2_shaped_b32_gflops"], peak["fc2_shaped_b256_gflops"],
-        "built" if native.available() else "unavailable (infer = torch path)"))
+        "built" if native.available() else "unavailable (train and infer = torch path)"))
     print("mode          batch  P  seq/s  quoted-ref  ratio (target)  ref-style-same-run  ratio  GFLOP/s  %peak")
     for r in rows:
         ref = r.get("reference_sequences_per_s")

@@ -478,7 +478,11 @@ class _KalmanNetSequence(torch.autograd.Function):
         return tuple(out[k] for k in _SEQUENCE_OUTPUTS)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, *grads):
+        if ctx.tape is None:
+            raise RuntimeError("KalmanNet's training kernel supports one backward per forward (its tape is then released); "
+                               "for retain_graph=True use KalmanNet(native=False)")
         network, inputs, tape, layout, out = ctx.network, ctx.inputs, ctx.tape, ctx.layout, ctx.out
         grad = dict(zip(_SEQUENCE_OUTPUTS, grads))
         z = inputs["z"]

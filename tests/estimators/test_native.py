@@ -317,3 +317,11 @@ def test_kalmannet_training_kernel_only_where_only_weights_need_gradients(monkey
     assert needs_grad[keys.MEASUREMENT_Z].grad is not None and not calls
     KalmanNet().run_sequence(seq, covariances=False)
     assert len(calls) == 1
+
+
+def test_kalmannet_training_kernel_second_backward_says_what_to_do():
+    out = KalmanNet().run_sequence(random_sequence(batch=3, steps=4), covariances=False)
+    loss = out[keys.POSTERIOR_STATE].sum()
+    loss.backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="one backward per forward"):
+        loss.backward()
