@@ -40,7 +40,7 @@ from torch.nn import functional as nnf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 
-from estimators import keys, native
+from estimators import keys, native, native_kalmannet
 from estimators.base import Estimator
 from estimators.implied_covariance import (
     UNKNOWN, assemble_covariance, implied_covariance, known_entries, log_likelihood_from_cholesky,
@@ -276,14 +276,14 @@ class KalmanNet(Estimator):
         return self._step(*inputs, state, use_kernel=True) if self._kernel_applies([*inputs, *state.values()]) else None
 
     def _kernel_applies(self, tensors) -> bool:
-        """Whether the fused CPU kernel (:func:`estimators.native.run_kalmannet`) can run the
+        """Whether the fused CPU kernel (:func:`estimators.native_kalmannet.run_kalmannet`) can run the
         recurrence: the exact classes (a subclass may change the equations) and the
         conditions of :func:`estimators.native.applicable`."""
         return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
                 and native.applicable(list(tensors), (), tuple(self.parameters())))
 
     def _kernel_trains(self, tensors) -> bool:
-        """Whether :func:`estimators.native.train_kalmannet` can run a training pass: gradients
+        """Whether :func:`estimators.native_kalmannet.train_kalmannet` can run a training pass: gradients
         wanted for the network's weights and for nothing else (no input needs one)."""
         return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork and torch.is_grad_enabled()
                 and any(p.requires_grad for p in self.gain_network.parameters()) and native.applicable(list(tensors), ()))
@@ -293,7 +293,7 @@ class KalmanNet(Estimator):
         outputs stacked over time, and with ``R`` and ``init_cov`` those of
         :meth:`_covariance_outputs` instead of ``"gains"`` and ``"residuals"``."""
         initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
-        out = native.run_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state,
+        out = native_kalmannet.run_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state,
                                    state, R, init_cov)
         out[keys.INNOVATION_MASK] = updates
         if R is not None:
@@ -366,7 +366,7 @@ class KalmanNet(Estimator):
             stacked = self._kernel_recurrence(z, updates, transition, is_init, init_state, carry, *((R, init_cov) if covariances else ()))
         elif not covariances and self._kernel_trains(tensors):
             initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
-            stacked = native.train_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, carry)
+            stacked = native_kalmannet.train_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, carry)
             stacked[keys.INNOVATION_MASK] = updates
         else:
             stacked = self._loop_recurrence(z, updates, transition, is_init, init_state, carry)

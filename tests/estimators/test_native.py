@@ -8,7 +8,7 @@ from tensordict import TensorDict
 
 from estimators import (
     IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, Estimator, KalmanFilter, KalmanNet, OracleFilter, keys, native,
-    rollout,
+    native_kalmannet, rollout,
 )
 from estimators.linalg import is_positive_definite
 from estimators.testing import random_sequence
@@ -55,15 +55,15 @@ def test_native_equals_torch_on_every_output(name, dtype):
             assert torch.equal(fused[key], reference[key]), key
 
 
-def _count_calls(monkeypatch, name: str) -> list:
+def _count_calls(monkeypatch, name: str, module=native) -> list:
     calls = []
-    original = getattr(native, name)
+    original = getattr(module, name)
 
     def counting(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(native, name, counting)
+    monkeypatch.setattr(module, name, counting)
     return calls
 
 
@@ -74,7 +74,7 @@ def spy(monkeypatch):
 
 @pytest.fixture
 def kalmannet_spy(monkeypatch):
-    return _count_calls(monkeypatch, "run_kalmannet")
+    return _count_calls(monkeypatch, "run_kalmannet", native_kalmannet)
 
 
 def test_gradients_take_the_torch_path(spy):
@@ -273,7 +273,7 @@ def _training_gradients(model, seq):
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried-state"])
 def test_kalmannet_training_kernel_gradients_equal_autograd(carried, monkeypatch):
     """float64, 2-D batch, 3 points with masked ones, missed steps, resets, units other than SI."""
-    calls = _count_calls(monkeypatch, "train_kalmannet")
+    calls = _count_calls(monkeypatch, "train_kalmannet", native_kalmannet)
     seq = _sequence(torch.float64)
     state = None
     if carried:
@@ -307,7 +307,7 @@ def test_kalmannet_training_kernel_float32_is_as_accurate_as_autograd():
 
 
 def test_kalmannet_training_kernel_only_where_only_weights_need_gradients(monkeypatch):
-    calls = _count_calls(monkeypatch, "train_kalmannet")
+    calls = _count_calls(monkeypatch, "train_kalmannet", native_kalmannet)
     seq = random_sequence(batch=3, steps=5, n_points=2)
     KalmanNet().run_sequence(seq)  # covariance outputs wanted: the torch path
     needs_grad = seq.clone()
