@@ -204,8 +204,8 @@ def _tape_offsets(network) -> Tensor:
 
 def _huge_page_tensor(numel: int, dtype) -> Tensor:
     """``torch.empty`` whose memory the kernel is asked to back with 2 MB pages (Linux
-    ``madvise``; elsewhere a no-op). The tape's rows lie a whole sequence apart, so with 4 kB
-    pages nearly every store of a block's row misses the TLB."""
+    ``madvise``; elsewhere a no-op). The tape's rows lie a whole sequence apart: with 2 MB
+    pages fewer of a block's stores miss the TLB, and a first touch faults 512x fewer pages."""
     tensor = torch.empty(numel, dtype=dtype)
     huge = 2 << 20
     start = -(-tensor.data_ptr() // huge) * huge
@@ -219,9 +219,10 @@ def _huge_page_tensor(numel: int, dtype) -> Tensor:
 
 
 class _TapeBuffer:
-    """The training tape's memory, reused across batches: first-touching ~0.5 GB (batch 256,
-    T = 100) costs ~0.1 s of page faults, as much as the rest of the backward. At most one
-    idle buffer is kept (the largest); :func:`release_training_memory` drops it."""
+    """The training tape's memory (~160 MB in float32 for batch 256, T = 100, one point per
+    step), reused across batches: first-touching fresh memory costs ~0.2 ms per MB in page
+    faults (measured), a third of the backward. At most one idle buffer is kept (the
+    largest); :func:`release_training_memory` drops it."""
 
     idle: list = []
 
@@ -256,6 +257,7 @@ class _KalmanNetSequence(torch.autograd.Function):
         tape = _TapeBuffer(rows, steps * points * n_pad, inputs["z"].dtype)
         out = run_kalmannet(network, **inputs, tape=tape.matrix)
         ctx.network, ctx.inputs, ctx.tape, ctx.layout, ctx.out = network, inputs, tape, layout, out
+        ctx.save_for_backward(*parameters)  # for autograd's check that no weight changed in place before backward
         ctx.mark_non_differentiable(out[keys.KALMANNET_LAST_MEASUREMENT])
         return tuple(out[k] for k in _SEQUENCE_OUTPUTS)
 
@@ -265,6 +267,7 @@ class _KalmanNetSequence(torch.autograd.Function):
         if ctx.tape is None:
             raise RuntimeError("KalmanNet's training kernel supports one backward per forward (its tape is then released); "
                                "for retain_graph=True use KalmanNet(native=False)")
+        ctx.saved_tensors  # raises if a weight was modified in place since the forward
         network, inputs, tape, layout, out = ctx.network, ctx.inputs, ctx.tape, ctx.layout, ctx.out
         grad = dict(zip(_SEQUENCE_OUTPUTS, grads))
         z = inputs["z"]
@@ -307,8 +310,9 @@ def train_kalmannet(network, initial_hidden, state_scale, z, updates, transition
     """:func:`run_kalmannet` (without covariances) differentiable in the network's weights.
 
     The forward records each layer's inputs and activations on a tape; the backward runs the
-    adjoint recurrence on the kernel (writing every layer's deltas to the tape) and then takes
-    each weight's gradient as one product ``delta Xᵀ`` over all steps, points and tracks. No
+    adjoint recurrence on the kernel, writing every layer's deltas to the tape (FC2's weight
+    gradients it accumulates itself, recomputing FC2's hidden layer), and then takes each
+    other weight's gradient as one product ``delta Xᵀ`` over all steps, points and tracks. No
     gradient flows to the inputs (the caller checks that none needs one).
     """
     inputs = dict(initial_hidden=initial_hidden, state_scale=state_scale, z=z, updates=updates, transition=transition,

@@ -325,3 +325,12 @@ def test_kalmannet_training_kernel_second_backward_says_what_to_do():
     loss.backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="one backward per forward"):
         loss.backward()
+
+
+def test_kalmannet_training_kernel_detects_weights_changed_before_backward():
+    knet = KalmanNet()
+    out = knet.run_sequence(random_sequence(batch=3, steps=4), covariances=False)
+    with torch.no_grad():
+        knet.gain_network.fc2[0].weight.add_(1.0)  # e.g. an optimiser step between forward and backward
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        out[keys.POSTERIOR_STATE].sum().backward()
