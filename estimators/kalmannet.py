@@ -275,26 +275,29 @@ class KalmanNet(Estimator):
     def native_step(self, inputs, state):
         return self._step(*inputs, state, use_kernel=True) if self._kernel_applies([*inputs, *state.values()]) else None
 
+    def _kernel_serves(self) -> bool:
+        """The kernels compute exactly these classes (a subclass may change the equations)."""
+        return self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
+
     def _kernel_applies(self, tensors) -> bool:
-        """Whether the fused CPU kernel (:func:`estimators.native_kalmannet.run_kalmannet`) can run the
-        recurrence: the exact classes (a subclass may change the equations) and the
-        conditions of :func:`estimators.native.applicable`."""
-        return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
-                and native.applicable(list(tensors), (), tuple(self.parameters())))
+        """Whether :func:`estimators.native_kalmannet.run_kalmannet` can run the recurrence:
+        the conditions of :func:`estimators.native.applicable`, no gradient wanted."""
+        return self._kernel_serves() and native.applicable(list(tensors), (), tuple(self.parameters()))
 
     def _kernel_trains(self, tensors) -> bool:
         """Whether :func:`estimators.native_kalmannet.train_kalmannet` can run a training pass: gradients
         wanted for the network's weights and for nothing else (no input needs one)."""
-        return (self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork and torch.is_grad_enabled()
-                and any(p.requires_grad for p in self.gain_network.parameters()) and native.applicable(list(tensors), ()))
+        return (self._kernel_serves() and torch.is_grad_enabled() and any(p.requires_grad for p in self.gain_network.parameters())
+                and native.applicable(list(tensors), ()))
 
-    def _kernel_recurrence(self, z, updates, transition, is_init, init_state, state, R=None, init_cov=None) -> dict:
+    def _kernel_recurrence(self, z, updates, transition, is_init, init_state, state, R=None, init_cov=None, train=False) -> dict:
         """The recurrence over ``[N, T, ...]`` sequences on the kernel: ``_recurrence``'s
-        outputs stacked over time, and with ``R`` and ``init_cov`` those of
-        :meth:`_covariance_outputs` instead of ``"gains"`` and ``"residuals"``."""
+        outputs stacked over time (differentiable in the weights with ``train``), and with
+        ``R`` and ``init_cov`` those of :meth:`_covariance_outputs` instead of ``"gains"`` and
+        ``"residuals"``."""
         initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
-        out = native_kalmannet.run_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state,
-                                   state, R, init_cov)
+        inputs = (self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, state)
+        out = native_kalmannet.train_kalmannet(*inputs) if train else native_kalmannet.run_kalmannet(*inputs, R, init_cov)
         out[keys.INNOVATION_MASK] = updates
         if R is not None:
             out[keys.KALMANNET_GAIN], out[keys.INNOVATION_RESIDUAL] = out.pop("gains"), out.pop("residuals")
@@ -365,9 +368,7 @@ class KalmanNet(Estimator):
         if self._kernel_applies(tensors):
             stacked = self._kernel_recurrence(z, updates, transition, is_init, init_state, carry, *((R, init_cov) if covariances else ()))
         elif not covariances and self._kernel_trains(tensors):
-            initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
-            stacked = native_kalmannet.train_kalmannet(self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, carry)
-            stacked[keys.INNOVATION_MASK] = updates
+            stacked = self._kernel_recurrence(z, updates, transition, is_init, init_state, carry, train=True)
         else:
             stacked = self._loop_recurrence(z, updates, transition, is_init, init_state, carry)
         if "gains" in stacked:  # the covariance outputs, unless the kernel computed them

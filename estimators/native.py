@@ -171,6 +171,15 @@ def flat(t: Tensor, batch: int, *shape: int) -> Tensor:
     return t.reshape(batch, *shape).contiguous()
 
 
+def call(library: ctypes.CDLL, kernel: str, arguments: ctypes.Structure, tensors: dict, dtype) -> None:
+    """Point ``arguments``' fields at ``tensors`` (by field name; None stays null) and call the
+    ``dtype`` variant of ``kernel``; the tensors must stay alive for the call."""
+    for name, tensor in tensors.items():
+        if tensor is not None:
+            setattr(arguments, name, tensor.data_ptr())
+    getattr(library, f"{kernel}_{str(dtype).removeprefix('torch.')}")(ctypes.byref(arguments))
+
+
 def run_step(
     models,
     z: Tensor,
@@ -229,10 +238,7 @@ def run_step(
     arguments = _Step(n=n, points=points, has_state=int(has_state), fallback=int(fallback), n_models=r,
                       threads=torch.get_num_threads(), initial_acceleration_variance=initial_acceleration_variance,
                       models=ctypes.cast(model_array, ctypes.c_void_p))
-    for name, tensor in (*inputs.items(), *out.items(), *tables.items()):
-        setattr(arguments, name, tensor.data_ptr())
-    kernel = f"kb_{'imm' if imm else 'kalman'}_step_{str(dtype).removeprefix('torch.')}"
-    getattr(library, kernel)(ctypes.byref(arguments))
+    call(library, f"kb_{'imm' if imm else 'kalman'}_step", arguments, {**inputs, **out, **tables}, dtype)
 
     shaped = lambda t, *shape: t.reshape(*batch_shape, *shape)
     result = {

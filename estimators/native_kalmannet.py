@@ -113,20 +113,16 @@ def _kalmannet_weights(network) -> list[Tensor]:
 
 def _kalmannet_call(kernel: str, network, tensors: dict, state_in: list, state_out: list, grad_state: list = (),
                     grad_fc2: list = (), **sizes) -> None:
-    """Fill struct KbKalmanNet from ``tensors`` (by field name; None stays null) and call
-    ``kernel``; the tensors must stay alive for the call (the caller holds them)."""
+    """Fill struct KbKalmanNet from ``tensors`` (by field name; the weights and the state and
+    gradient lists by position) and call ``kernel``; the tensors must stay alive for the call."""
     arguments = _KalmanNet(threads=torch.get_num_threads(), in_mult=network.fc5[0].out_features // 6,
                            fc2_hidden=network.fc2[0].out_features, **sizes)
-    for name, tensor in tensors.items():
-        if tensor is not None and name != "weights":
-            setattr(arguments, name, tensor.data_ptr())
-    for i, weight in enumerate(tensors["weights"]):
-        arguments.weights[i] = weight.data_ptr()
-    for array, values in ((arguments.state_in, state_in), (arguments.state_out, state_out), (arguments.grad_state, grad_state),
-                          (arguments.grad_fc2, grad_fc2)):
+    for array, values in ((arguments.weights, tensors["weights"]), (arguments.state_in, state_in),
+                          (arguments.state_out, state_out), (arguments.grad_state, grad_state), (arguments.grad_fc2, grad_fc2)):
         for i, tensor in enumerate(values):
             array[i] = None if tensor is None else tensor.data_ptr()
-    getattr(_kernels(), f"{kernel}_{str(tensors['z'].dtype).removeprefix('torch.')}")(ctypes.byref(arguments))
+    fields = {name: tensor for name, tensor in tensors.items() if name != "weights"}
+    native.call(_kernels(), kernel, arguments, fields, tensors["z"].dtype)
 
 
 def run_kalmannet(

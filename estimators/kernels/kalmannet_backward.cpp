@@ -124,6 +124,27 @@ template <typename V> struct Fc2Gradient {
   V inputs[L][kInVectors], deltas[L][kOutVectors];
 };
 
+// Where one GRU's forward values and backward deltas lie on the tape.
+struct GruTape {
+  int input, hidden, gates, delta_input, delta_hidden;
+};
+constexpr GruTape kGruTapeQ{kTapeA5, kTapeHq, kTapeGatesQ, kTapeDgiQ, kTapeDghQ};
+constexpr GruTape kGruTapeSigma{kTapeSigmaIn, kTapeHsigma, kTapeGatesSigma, kTapeDgiSigma, kTapeDghSigma};
+constexpr GruTape kGruTapeS{kTapeSIn, kTapeHs, kTapeGatesS, kTapeDgiS, kTapeDghS};
+
+// gru_backward for the GRU whose weights start at `first_weight`, reading its input (into x),
+// old hidden state and gates from the tape and writing its deltas there.
+template <typename V, typename S, typename M>
+inline void gru_backward_taped(const Network<S>& net, int first_weight, const GruTape& fields, int n_in, int H, BackwardWorkspace<V>& bw,
+                               const TapeSlot<S>& slot, M keep, V* x, const V* h_new_bar, V* x_bar, V* h_bar) {
+  slot.get_rows(fields.input, n_in, x);
+  slot.get_rows(fields.hidden, H, bw.h_old);
+  slot.get_rows(fields.gates, 4 * H, bw.gates);
+  gru_backward(net.gru(first_weight), n_in, H, bw.gates, bw.h_old, h_new_bar, bw.dgi.data(), bw.dgh.data(), x_bar, h_bar);
+  slot.put_rows(fields.delta_input, 3 * H, keep, bw.dgi.data());
+  slot.put_rows(fields.delta_hidden, 3 * H, keep, bw.dgh.data());
+}
+
 // GainNetwork's backward for one update. In: the adjoints of the gain (network units) and of
 // the new h_Q, h_Σ, h_S (bw.adjoint); out: those of the old hidden states (bw.adjoint) and
 // of the normalised features F2, F3, F4. Every layer's delta goes to the tape.
@@ -168,12 +189,7 @@ inline void gain_network_backward(const Network<S>& net, BackwardWorkspace<V>& b
   for (int i = 0; i < kM * kM; ++i) bw.out_sigma_bar[i] = bw.d_fc4_in[i] + bw.d_fc2_in[i];
   for (int i = 0; i < kN * kN; ++i) bw.h_s_bar[i] = h_s_bar[i] + bw.d_fc3_in[i] + bw.d_fc2_in[kM * kM + i];
   // GRU_S, then FC7 (F1 ⊕ F2) and FC1 (out_Σ).
-  slot.get_rows(kTapeSIn, s_width, bw.s_in.data());
-  slot.get_rows(kTapeHs, kN * kN, bw.h_old);
-  slot.get_rows(kTapeGatesS, 4 * kN * kN, bw.gates);
-  gru_backward(net.gru(kGruSWih), s_width, kN * kN, bw.gates, bw.h_old, bw.h_s_bar, bw.dgi.data(), bw.dgh.data(), bw.d_s_in.data(), h_s_bar);
-  slot.put_rows(kTapeDgiS, 3 * kN * kN, keep, bw.dgi.data());
-  slot.put_rows(kTapeDghS, 3 * kN * kN, keep, bw.dgh.data());
+  gru_backward_taped(net, kGruSWih, kGruTapeS, s_width, kN * kN, bw, slot, keep, bw.s_in.data(), bw.h_s_bar, bw.d_s_in.data(), h_s_bar);
   relu_backward(bw.s_in.data() + kN * kN, bw.d_s_in.data() + kN * kN, bw.d_wide.data(), 2 * kN * net.in_mult);
   slot.put_rows(kTapeD7, 2 * kN * net.in_mult, keep, bw.d_wide.data());
   dense_backward<false>(w[kFc7W], 2 * kN, 2 * kN * net.in_mult, bw.d_wide.data(), bw.small_bar);
@@ -182,24 +198,14 @@ inline void gain_network_backward(const Network<S>& net, BackwardWorkspace<V>& b
   slot.put_rows(kTapeD1, kN * kN, keep, bw.d1);
   dense_backward<true>(w[kFc1W], kM * kM, kN * kN, bw.d1, bw.out_sigma_bar);
   // GRU_Σ (its output out_Σ), then FC6 (F3).
-  slot.get_rows(kTapeSigmaIn, kM * kM + wide, bw.sigma_in.data());
-  slot.get_rows(kTapeHsigma, kM * kM, bw.h_old);
-  slot.get_rows(kTapeGatesSigma, 4 * kM * kM, bw.gates);
-  gru_backward(net.gru(kGruSigmaWih), kM * kM + wide, kM * kM, bw.gates, bw.h_old, bw.out_sigma_bar, bw.dgi.data(), bw.dgh.data(),
-               bw.d_sigma_in.data(), h_sigma_bar);
-  slot.put_rows(kTapeDgiSigma, 3 * kM * kM, keep, bw.dgi.data());
-  slot.put_rows(kTapeDghSigma, 3 * kM * kM, keep, bw.dgh.data());
+  gru_backward_taped(net, kGruSigmaWih, kGruTapeSigma, kM * kM + wide, kM * kM, bw, slot, keep, bw.sigma_in.data(), bw.out_sigma_bar,
+                     bw.d_sigma_in.data(), h_sigma_bar);
   for (int i = 0; i < kM * kM; ++i) bw.h_q_bar[i] = h_q_bar[i] + bw.d_sigma_in[i];
   relu_backward(bw.sigma_in.data() + kM * kM, bw.d_sigma_in.data() + kM * kM, bw.d_wide.data(), wide);
   slot.put_rows(kTapeD6, wide, keep, bw.d_wide.data());
   dense_backward<false>(w[kFc6W], kM, wide, bw.d_wide.data(), f3_bar);
   // GRU_Q, then FC5 (F4).
-  slot.get_rows(kTapeA5, wide, bw.a5.data());
-  slot.get_rows(kTapeHq, kM * kM, bw.h_old);
-  slot.get_rows(kTapeGatesQ, 4 * kM * kM, bw.gates);
-  gru_backward(net.gru(kGruQWih), wide, kM * kM, bw.gates, bw.h_old, bw.h_q_bar, bw.dgi.data(), bw.dgh.data(), bw.d_wide.data(), h_q_bar);
-  slot.put_rows(kTapeDgiQ, 3 * kM * kM, keep, bw.dgi.data());
-  slot.put_rows(kTapeDghQ, 3 * kM * kM, keep, bw.dgh.data());
+  gru_backward_taped(net, kGruQWih, kGruTapeQ, wide, kM * kM, bw, slot, keep, bw.a5.data(), bw.h_q_bar, bw.d_wide.data(), h_q_bar);
   relu_backward(bw.a5.data(), bw.d_wide.data(), bw.d_wide.data(), wide);
   slot.put_rows(kTapeD5, wide, keep, bw.d_wide.data());
   dense_backward<false>(w[kFc5W], kM, wide, bw.d_wide.data(), f4_bar);
