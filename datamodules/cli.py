@@ -14,7 +14,7 @@ import json
 import sys
 import time
 
-from datamodules.convert import convert_dataset
+from datamodules.convert import ConvertOptions, convert_dataset
 from datamodules.layout import RadarNoise
 from datamodules.radarscenes import RadarScenesFormatError
 from datamodules.simulate import PRESETS, simulate_dataset
@@ -35,13 +35,19 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--frame", choices=("sequence", "car"), default="sequence")
     conv.add_argument("--tail", choices=("drop", "pad"), default="drop", help="a track's last window shorter than K")
     conv.add_argument("--min-tail", type=int, default=10, help="with --tail pad: fewest steps of a padded window")
-    conv.add_argument("--velocity-covariance", choices=("per_point", "shared"), default="per_point")
+    conv.add_argument("--point-covariance", choices=("fused", "independent"), default="fused",
+                      help="fused: a step's b points together carry one fused measurement's information (each gets "
+                           "b R_fused); independent: each point counted as an independent measurement (naive)")
+    conv.add_argument("--targets", choices=("ground_truth", "centroid"), default="ground_truth",
+                      help="targets of train/validation: the object's centre where known, or the cluster centroid")
     conv.add_argument("--no-residual-inflation", action="store_true",
                       help="keep the Doppler std even when a cluster's fit residuals are larger")
-    conv.add_argument("--yaw-rate-std", type=float, default=0.1,
+    conv.add_argument("--yaw-rate-std", type=float, default=ConvertOptions.yaw_rate_std,
                       help="rad/s: target yaw-rate prior for the velocity covariance's rotation term")
-    conv.add_argument("--extent-std", type=float, default=1.0,
-                      help="m: a detection's offset from the object's centre, added to the position variance")
+    conv.add_argument("--doppler-spread-std", type=float, default=ConvertOptions.doppler_spread_std,
+                      help="m/s: Doppler noise floor of clusters too small to show their spread (wheels, rotation)")
+    conv.add_argument("--extent", type=float, nargs=2, default=ConvertOptions.extent, metavar=("LENGTH", "WIDTH"),
+                      help="m: object size for the contour-offset term of the position covariance (0 0: none)")
     conv.add_argument("--sequence", action="append", dest="sequences", help="convert only this sequence (repeatable)")
     conv.add_argument("--ground-truth", dest="ground_truth_dir", help="folder of <sequence>.parquet ground truth")
     noise = RadarNoise()
@@ -68,8 +74,8 @@ def main(argv: list[str]) -> int:
         manifest = convert_dataset(
             args.src, args.dst, window=args.window, workers=args.workers, frame=args.frame, tail=args.tail,
             min_tail=args.min_tail, noise=RadarNoise(**overrides) if overrides else None,
-            velocity_covariance=args.velocity_covariance, inflate_with_residuals=not args.no_residual_inflation,
-            yaw_rate_std=args.yaw_rate_std, extent_std=args.extent_std,
+            point_covariance=args.point_covariance, inflate_with_residuals=not args.no_residual_inflation,
+            yaw_rate_std=args.yaw_rate_std, doppler_spread_std=args.doppler_spread_std, extent=tuple(args.extent), targets=args.targets,
             sequences=args.sequences, ground_truth_dir=args.ground_truth_dir,
         )
         elapsed = time.perf_counter() - start

@@ -5,10 +5,14 @@ Per sequence (in parallel over sequences, one sequence in memory per worker):
 1. read and validate it (:mod:`datamodules.radarscenes`); NaN rows are counted;
 2. keep detections labelled CAR, LARGE_VEHICLE, TRUCK or BUS that carry a track_id;
 3. a cluster = one track in one scan (scene); sort by track, scan, compensated Doppler;
-4. per cluster: the b-point selection and the Doppler least-squares velocity with its
-   covariance (:mod:`datamodules.selection`); each point's R from polar noise;
+4. per cluster: the b-point selection and the robust Doppler velocity fit with its
+   covariance (:mod:`datamodules.selection`); the step's fused measurement (mean of the
+   raw points, the fitted velocity) and its covariance: polar sensor noise, the contour
+   offset, the rotation term; by default each of the b points carries b times it, so the
+   b sequential updates count the step's information once (``point_covariance``);
 5. targets from the simulator's ground truth where it exists (linear interpolation of
    the 100 Hz samples at the scan timestamp), else the cluster centroid (position only);
+   ``targets="centroid"`` uses the centroid on train and validation even where truth exists;
 6. windows of K consecutive scans of a track; a shorter tail is dropped (``tail="drop"``)
    or padded to K with ``step_mask = False`` (``tail="pad"``, if >= ``min_tail`` steps).
 
@@ -32,6 +36,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -47,6 +52,7 @@ from datamodules.selection import MAX_POINTS, doppler_velocity, select_points
 WINDOW_ID_STRIDE = 1 << 24  # window_id = sequence_index * stride + window number in sequence
 _READ_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated", "x_cc", "y_cc",
                 "x_seq", "y_seq", "track_id", "label_id")
+CENTROID_SPLITS = ("train", "validation")  # the splits that targets="centroid" applies to
 DROP_REASONS = ("nan", "not_in_scene", "static", "other_label", "vehicle_without_track", "short_track_or_tail")
 
 
@@ -61,18 +67,43 @@ class ConvertOptions:
     labels: tuple[int, ...] = tuple(int(label) for label in layout.ROAD_VEHICLE_LABELS)
     noise: RadarNoise = field(default_factory=RadarNoise)
     inflate_with_residuals: bool = True
-    # "per_point": every point carries the cluster's velocity covariance (the paper's b
-    # sequential updates); "shared": it is multiplied by n_points so the b updates
-    # together carry the cluster's velocity information once.
-    velocity_covariance: str = "per_point"
-    # A rotating body's Doppler profile is that of a translation by v_c - omega x d (d:
-    # sensor -> object centre), so the fitted velocity errs by omega * range across the
-    # line of sight. That error enters the tangential variance as (yaw_rate_std * range)^2.
-    yaw_rate_std: float = 0.1
-    # Detections lie on the object's visible contour, not at its centre (the target), up
-    # to half a length or width away; the sensor noise does not describe that offset. Its
-    # std (m) is added, isotropically, to every point's position variance. 0 disables it.
-    extent_std: float = 1.0
+    # How the b points of a step share its information. "fused": the step is ONE fused
+    # measurement (the mean of its raw points and the cluster's Doppler velocity, with their
+    # covariance R_fused); each of the b points gets R_j = b * R_fused, so the b sequential
+    # updates together equal that one update. "independent": each point is treated as an
+    # independent measurement (its own polar R, the cluster's velocity covariance on every
+    # point), which counts the step's information b times over (the naive reading).
+    point_covariance: str = "fused"
+    # A rotating body's Doppler profile is that of a translation by v_c + omega x (s - c)
+    # (s: sensor, c: centre), so the fitted velocity errs by omega * range across the line
+    # of sight. That error enters the tangential variance as (yaw_rate_std * range)^2.
+    # Default: the 95th percentile of |yaw rate| of the moving vehicles in the simulated
+    # training traffic (0.2-0.35 rad/s; their rms is 0.09-0.16, the eight drive's 0.56).
+    yaw_rate_std: float = 0.3
+    # A vehicle's detections scatter in Doppler about its body velocity (wheels spin, the
+    # body turns). Clusters too small for their residuals to show it (fewer than two residual
+    # degrees of freedom) get this std (m/s) as their Doppler noise. Default: the rms radial
+    # error of single-detection fits in the simulated training traffic (1.5-1.7 m/s).
+    doppler_spread_std: float = 1.5
+    # Detections lie on the object's visible contour, not at its centre (the target). The
+    # offset is modelled as noise common to the step's points, of the size of a point
+    # uniformly on the contour of a (length, width) rectangle; (0, 0) disables it.
+    extent: tuple[float, float] = (4.5, 1.8)
+    # Which targets train and validation carry: "ground_truth" (the object's centre, where
+    # the source has it) or "centroid" (the cluster's mean detection, position only, as real
+    # RadarScenes allows). Other splits (the test drives) keep their ground truth.
+    targets: str = "ground_truth"
+
+    @property
+    def offset_variance(self) -> float:
+        """Per-axis variance (m²) of a contour point's offset from the centre: for a point
+        uniformly on the perimeter of an L x W rectangle, E|d|² = (L (L²/12 + W²/4) +
+        W (W²/12 + L²/4)) / (L + W), shared equally by the two axes."""
+        length, width = self.extent
+        if length + width == 0:
+            return 0.0
+        mean_square = (length * (length**2 / 12 + width**2 / 4) + width * (width**2 / 12 + length**2 / 4)) / (length + width)
+        return mean_square / 2
 
     def validate(self):
         if self.window < 1:
@@ -81,12 +112,16 @@ class ConvertOptions:
             raise ValueError(f"frame must be 'sequence' or 'car', got {self.frame!r}")
         if self.tail not in ("drop", "pad"):
             raise ValueError(f"tail must be 'drop' or 'pad', got {self.tail!r}")
-        if self.velocity_covariance not in ("per_point", "shared"):
-            raise ValueError(f"velocity_covariance must be 'per_point' or 'shared', got {self.velocity_covariance!r}")
+        if self.point_covariance not in ("fused", "independent"):
+            raise ValueError(f"point_covariance must be 'fused' or 'independent', got {self.point_covariance!r}")
+        if self.targets not in ("ground_truth", "centroid"):
+            raise ValueError(f"targets must be 'ground_truth' or 'centroid', got {self.targets!r}")
         if self.yaw_rate_std < 0:
             raise ValueError(f"yaw_rate_std must be >= 0, got {self.yaw_rate_std}")
-        if self.extent_std < 0:
-            raise ValueError(f"extent_std must be >= 0, got {self.extent_std}")
+        if self.doppler_spread_std < 0:
+            raise ValueError(f"doppler_spread_std must be >= 0, got {self.doppler_spread_std}")
+        if len(self.extent) != 2 or min(self.extent) < 0:
+            raise ValueError(f"extent must be (length, width) >= 0 in metres, got {self.extent}")
         if not 1 <= self.min_tail <= self.window:
             raise ValueError(f"min_tail must be within 1..window, got {self.min_tail}")
 
@@ -94,6 +129,7 @@ class ConvertOptions:
         out = asdict(self)
         out["noise"] = self.noise.to_dict()
         out["labels"] = list(self.labels)
+        out["extent"] = list(self.extent)
         return out
 
     def fingerprint(self) -> str:
@@ -203,12 +239,14 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
         angle = phi
     noise = options.noise
     rng_ = radar["range_sc"][rows]
-    pos_cov = geometry.polar_position_covariance(rng_, angle, noise.range_std, noise.azimuth_std(radar["azimuth_sc"][rows]))
+    azimuth_std = noise.azimuth_std(radar["azimuth_sc"][rows])
+    pos_cov = geometry.polar_position_covariance(rng_, angle, noise.range_std, azimuth_std)
 
     # Selection, velocity, covariances.
     if n_clusters:
         fit = doppler_velocity(angle, vr, starts, counts, noise.doppler_std, noise.unobserved_velocity_std,
-                               options.inflate_with_residuals, noise.observable_velocity_std)
+                               options.inflate_with_residuals, noise.observable_velocity_std,
+                               spread_std=options.doppler_spread_std, angle_variance=azimuth_std**2)
         offsets, n_raw = select_points(counts)
     else:
         fit = None
@@ -226,24 +264,33 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     slot = np.minimum(n_raw, 3)  # the mean goes right after the raw points
     cl = np.arange(n_clusters)
     mean_xy = z[:, :3, :2].sum(axis=1) / m
-    mean_cov = R[:, :3, :2, :2].sum(axis=1) / (m * m)[:, :, None]
+    # The mean's noise; the contour offset is common to the step's points, so it does not average out.
+    mean_cov = R[:, :3, :2, :2].sum(axis=1) / (m * m)[:, :, None] + options.offset_variance * np.eye(2)
     z[cl[has_mean], slot[has_mean], :2] = mean_xy[has_mean]
-    R[cl[has_mean], slot[has_mean], :2, :2] = mean_cov[has_mean]
-    R[:, :, 1, 0] = R[:, :, 0, 1]
     n_points = n_raw + has_mean
     point_mask = np.arange(MAX_POINTS)[None, :] < n_points[:, None]
-    R[:, :, 0, 0] += np.where(point_mask, options.extent_std**2, 0.0)
-    R[:, :, 1, 1] += np.where(point_mask, options.extent_std**2, 0.0)
     if n_clusters:
         mean_c = np.add.reduceat(np.cos(angle), starts)
         mean_s = np.add.reduceat(np.sin(angle), starts)
         norm = np.maximum(np.hypot(mean_c, mean_s), 1e-12)
-        tangent = np.stack([-mean_s / norm, mean_c / norm], axis=1)
+        tangent = np.stack([-mean_s / norm, mean_c / norm], axis=1)  # across the sensor's line of sight
         rotation_var = (options.yaw_rate_std * np.add.reduceat(rng_, starts) / counts) ** 2
         vel_cov = fit.covariance + rotation_var[:, None, None] * tangent[:, :, None] * tangent[:, None, :]
-        vel_cov = vel_cov * (n_points[:, None, None] if options.velocity_covariance == "shared" else 1.0)
         z[:, :, 2:] = np.where(point_mask[:, :, None], fit.velocity[:, None, :], 0.0)
-        R[:, :, 2:, 2:] = np.where(point_mask[:, :, None, None], vel_cov[:, None, :, :], 0.0)
+    else:
+        vel_cov = np.zeros((0, 2, 2))
+    if options.point_covariance == "fused":
+        # Every point carries b times the fused covariance: b updates with b R on z_1..z_b equal
+        # one update with their average, which for [p_1, .., p_n, mean] is the mean point.
+        b = n_points[:, None, None, None].astype(np.float64)
+        R[:, :, :2, :2] = mean_cov[:, None] * b
+        R[:, :, 2:, 2:] = vel_cov[:, None] * b
+    else:
+        R[cl[has_mean], slot[has_mean], :2, :2] = mean_cov[has_mean]
+        R[:, :3, 0, 0] += np.where(chosen, options.offset_variance, 0.0)
+        R[:, :3, 1, 1] += np.where(chosen, options.offset_variance, 0.0)
+        R[:, :, 2:, 2:] = vel_cov[:, None]
+    R[:, :, 1, 0] = R[:, :, 0, 1]
     # Unused slots get R = I so a batched Cholesky never meets a zero matrix.
     R[~point_mask] = np.eye(4)
 
@@ -254,7 +301,7 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     source = np.full(n_clusters, schema.TARGET_CENTROID, np.int8)
     manoeuvre = np.full(n_clusters, -1, np.int8)
     found = np.zeros(n_clusters, bool)
-    gt_path = dataset.ground_truth_path(name)
+    gt_path = dataset.ground_truth_path(name) if options.targets == "ground_truth" or split not in CENTROID_SPLITS else None
     if gt_path is not None and n_clusters:
         gt_code, gt = _ground_truth(gt_path, track_names)
         truth, manoeuvre, found = _interpolate_truth(gt_code, gt, c_track, step_time)
@@ -396,8 +443,10 @@ def _noise_for(dataset: RadarScenes, options: ConvertOptions, noise_given: bool)
 
 
 def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = "sequence", tail: str = "drop",
-                    min_tail: int = 10, noise: RadarNoise | None = None, velocity_covariance: str = "per_point",
-                    inflate_with_residuals: bool = True, yaw_rate_std: float = 0.1, extent_std: float = 1.0, sequences=None,
+                    min_tail: int = 10, noise: RadarNoise | None = None, point_covariance: str = "fused",
+                    inflate_with_residuals: bool = True, yaw_rate_std: float = ConvertOptions.yaw_rate_std,
+                    doppler_spread_std: float = ConvertOptions.doppler_spread_std,
+                    extent: tuple[float, float] = ConvertOptions.extent, targets: str = "ground_truth", sequences=None,
                     ground_truth_dir=None) -> dict:
     """Convert a RadarScenes-layout dataset to Parquet windows; returns the manifest.
 
@@ -414,11 +463,15 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
         min_tail: with ``pad``, the fewest steps a padded window may have.
         noise: radar noise for R; default: the simulator's recorded noise if ``src`` is
             simulated, else :class:`~datamodules.layout.RadarNoise` defaults.
-        velocity_covariance: ``per_point`` or ``shared`` (see :class:`ConvertOptions`).
+        point_covariance: ``fused`` (the b points of a step carry one fused measurement's
+            information) or ``independent`` (the naive fusion; see :class:`ConvertOptions`).
         yaw_rate_std: prior std of a target's yaw rate (rad/s) for the rotation term of
             the velocity covariance (see :class:`ConvertOptions`); 0 disables it.
-        extent_std: std (m) of a detection's offset from the object's centre, added to
-            every point's position variance (see :class:`ConvertOptions`); 0 disables it.
+        extent: ``(length, width)`` (m) of the objects, for the contour-offset term of the
+            position covariance (see :class:`ConvertOptions`); ``(0, 0)`` disables it.
+        doppler_spread_std: Doppler noise floor (m/s) of clusters too small to show their
+            spread (see :class:`ConvertOptions`); 0 uses the sensor's Doppler noise alone.
+        targets: ``ground_truth`` or ``centroid`` targets on train and validation.
         sequences: restrict to these sequence names (default all).
 
     Example:
@@ -426,10 +479,15 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
     """
     dataset = RadarScenes(src, ground_truth_dir=ground_truth_dir)
     options = ConvertOptions(window=window, frame=frame, tail=tail, min_tail=min_tail, noise=noise or RadarNoise(),
-                             inflate_with_residuals=inflate_with_residuals, velocity_covariance=velocity_covariance,
-                             yaw_rate_std=yaw_rate_std, extent_std=extent_std)
+                             inflate_with_residuals=inflate_with_residuals, point_covariance=point_covariance,
+                             yaw_rate_std=yaw_rate_std, doppler_spread_std=doppler_spread_std, extent=tuple(extent),
+                             targets=targets)
     options.validate()
     options, noise_source = _noise_for(dataset, options, noise is not None)
+    if noise_source == "default":
+        warnings.warn(f"{dataset.root}: no {layout.SIMULATION_JSON} and no noise given: R uses the simulator's default "
+                      f"radar noise {options.noise.to_dict()}; pass the sensor's own (kalmanbench data convert "
+                      "--range-std/--azimuth-std-*/--doppler-std)", UserWarning, stacklevel=2)
     dst = Path(dst)
     dst.mkdir(parents=True, exist_ok=True)
     for stale in dst.glob("*/.*.tmp-*"):  # leftovers of a crashed run: never looked finished

@@ -115,6 +115,7 @@ def test_targets_come_from_ground_truth_with_the_manoeuvre(smoke_root, smoke_clu
     np.testing.assert_allclose(a["target_range"], np.hypot(a["target_state"][:, 0], a["target_state"][:, 1]), rtol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:.*no simulation.json")
 def test_centroid_targets_without_ground_truth(smoke_root, tmp_path):
     manifest = convert_dataset(smoke_root, tmp_path / "c", window=20, sequences=["sequence_1"],
                                ground_truth_dir=tmp_path / "nowhere")
@@ -216,16 +217,96 @@ def test_nan_rows_are_counted_in_the_manifest(smoke_root, tmp_path):
     assert manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
 
 
-def test_position_covariance_includes_the_extent(smoke_root, tmp_path):
+def _kalman_update(x, P, z, R):
+    """One textbook linear update with H = [I4 0] (numpy)."""
+    H = np.eye(4, 6)
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    return x + K @ (z - H @ x), (np.eye(6) - K @ H) @ P
+
+
+def test_fused_points_carry_one_measurement(smoke_root, tmp_path):
+    convert_dataset(smoke_root, tmp_path / "f", window=20, sequences=["sequence_eight"])
+    a = as_arrays(read_split(tmp_path / "f", "eight"))
+    real = a["step_mask"]
+    n, z, R = a["n_points"][real], a["z"][real].astype(np.float64), a["R"][real].astype(np.float64)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for i in np.flatnonzero(n > 1)[:200]:
+        b = n[i]
+        # Every point carries b times one covariance ...
+        np.testing.assert_allclose(R[i, :b], np.broadcast_to(R[i, 0], R[i, :b].shape), rtol=1e-6)
+        # ... so the b sequential updates equal one update with the mean point and R / b.
+        A = rng.normal(size=(6, 6))
+        x0, P0 = rng.normal(size=6), A @ A.T + 3 * np.eye(6)
+        x, P = x0, P0
+        for j in range(b):
+            x, P = _kalman_update(x, P, z[i, j], R[i, j])
+        fused = np.r_[z[i, :b - 1, :2].mean(0), z[i, 0, 2:]]
+        x1, P1 = _kalman_update(x0, P0, fused, R[i, 0] / b)
+        np.testing.assert_allclose(x, x1, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(P, P1, rtol=1e-6, atol=1e-6)
+        checked += 1
+    assert checked > 50
+
+
+def test_independent_points_count_the_step_b_times(smoke_root, tmp_path):
     arrays = {}
-    for extent in (0.0, 1.5):
-        dst = tmp_path / f"extent{extent}"
-        convert_dataset(smoke_root, dst, window=20, extent_std=extent, sequences=["sequence_eight"])
+    for mode in ("fused", "independent"):
+        convert_dataset(smoke_root, tmp_path / mode, window=20, point_covariance=mode, sequences=["sequence_eight"])
+        arrays[mode] = as_arrays(read_split(tmp_path / mode, "eight"))
+    fused, naive = arrays["fused"], arrays["independent"]
+    real = fused["step_mask"]
+    np.testing.assert_array_equal(fused["z"], naive["z"])  # same points, other covariances
+    n = fused["n_points"][real]
+    information = lambda R, b: sum(np.linalg.inv(R[:, j].astype(np.float64)) * (j < b)[:, None, None] for j in range(4))
+    fused_info, naive_info = information(fused["R"][real], n), information(naive["R"][real], n)
+    # The velocity is one Doppler fit: the naive fusion holds b times its information.
+    np.testing.assert_allclose(naive_info[:, 2:, 2:], fused_info[:, 2:, 2:] * n[:, None, None], rtol=1e-3)
+    many = n > 2
+    ratio = np.trace(naive_info[many, :2, :2], axis1=1, axis2=2) / np.trace(fused_info[many, :2, :2], axis1=1, axis2=2)
+    assert ratio.min() > 1.5  # positions too: the mean is fused beside the points it averages
+
+
+def test_contour_offset_variance_is_that_of_a_point_on_the_perimeter(smoke_root, tmp_path):
+    from datamodules.convert import ConvertOptions
+
+    assert ConvertOptions(extent=(2.0, 2.0)).offset_variance == pytest.approx(2 / 3)  # square: E|d|^2 = 4/3
+    # Monte Carlo: points uniform on the perimeter of a 4.5 x 1.8 rectangle.
+    rng = np.random.default_rng(1)
+    L, W = 4.5, 1.8
+    u = rng.random(400_000) * 2 * (L + W)
+    on_long = (u % (L + W)) < L
+    along = np.where(on_long, (u % (L + W)) - L / 2, L / 2)
+    across = np.where(on_long, W / 2, (u % (L + W)) - L - W / 2)
+    assert ConvertOptions(extent=(L, W)).offset_variance == pytest.approx(np.mean(along**2 + across**2) / 2, rel=1e-2)
+    arrays = {}
+    for extent in ((0.0, 0.0), (L, W)):
+        dst = tmp_path / f"extent{extent[0]}"
+        convert_dataset(smoke_root, dst, window=20, extent=extent, sequences=["sequence_eight"])
         arrays[extent] = as_arrays(read_split(dst, "eight"))
-    real = arrays[0.0]["point_mask"]
-    added = arrays[1.5]["R"] - arrays[0.0]["R"]
-    np.testing.assert_allclose(added[..., 0, 0][real], 1.5**2, rtol=1e-5)
-    np.testing.assert_allclose(added[..., 1, 1][real], 1.5**2, rtol=1e-5)
-    added[..., 0, 0] = added[..., 1, 1] = 0.0
-    assert np.abs(added[real]).max() == 0  # nothing else changes
-    assert np.abs(added[~real]).max() == 0  # padding keeps R = I
+    real = arrays[(0.0, 0.0)]["point_mask"]
+    n = arrays[(0.0, 0.0)]["n_points"][..., None].repeat(4, -1)[real]
+    added = (arrays[(L, W)]["R"] - arrays[(0.0, 0.0)]["R"])[real]
+    expected = ConvertOptions(extent=(L, W)).offset_variance * n  # common to the points: b times R_fused's
+    np.testing.assert_allclose(added[:, 0, 0], expected, rtol=1e-4)
+    np.testing.assert_allclose(added[:, 1, 1], expected, rtol=1e-4)
+    added[:, 0, 0] = added[:, 1, 1] = 0.0
+    assert np.abs(added).max() == 0  # nothing else changes
+    for cov in arrays[(L, W)]["R"][real]:
+        np.linalg.cholesky(cov.astype(np.float32))  # positive definite even in float32
+
+
+def test_centroid_targets_on_train_and_validation_only(smoke_root, tmp_path):
+    convert_dataset(smoke_root, tmp_path / "c", window=20, targets="centroid",
+                    sequences=["sequence_1", "sequence_eight"])
+    train = as_arrays(read_split(tmp_path / "c", "train"))
+    assert np.all(train["target_source"][train["step_mask"]] == schema.TARGET_CENTROID)
+    assert not train["target_mask"][:, 2:].any()
+    eight = as_arrays(read_split(tmp_path / "c", "eight"))  # a test drive keeps its ground truth
+    assert np.all(eight["target_source"] == schema.TARGET_GROUND_TRUTH) and eight["target_mask"].all()
+
+
+def test_foreign_data_without_noise_warns_that_simulator_defaults_are_used(smoke_root, tmp_path):
+    with pytest.warns(UserWarning, match="no simulation.json and no noise given"):
+        convert_dataset(smoke_root, tmp_path / "c", window=20, sequences=["sequence_1"], ground_truth_dir=tmp_path / "none")
