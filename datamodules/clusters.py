@@ -33,6 +33,7 @@ COLUMNS = {
     "z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.MEASUREMENT_DIM)),
     "R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.MEASUREMENT_DIM, schema.MEASUREMENT_DIM)),
     "point_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
+    "velocity_rank": (keys.MEASUREMENT_VELOCITY_RANK, ()),
     "dt": (keys.DT, ()),
     "is_init": (keys.IS_INIT, (1,)),
     "step_mask": (keys.STEP_MASK, ()),
@@ -338,3 +339,59 @@ class RadarClusterDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(self.predict_split, train=False)
+
+
+def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32, gap_dt: float = 0.05) -> TensorDict:
+    """Every track of a split as one continuous sequence: its windows joined end to end.
+
+    The paper evaluates its drives as one continuous track each, while the converted windows
+    restart the filter every K steps. This joins a track's windows (in time order) into one
+    ``[n_tracks, T_max]`` sequence that starts once (``is_init`` at its first step only), with
+    ``dt`` from the timestamps across window boundaries. Shorter tracks are padded at the end
+    with ``step_mask`` false (no points, ``dt = gap_dt``: pure predictions nothing counts).
+
+    Example:
+        >>> tracks = continuous_tracks("clusters", "eight")  # doctest: +SKIP
+        >>> tracks.batch_size                                 # doctest: +SKIP
+        torch.Size([1, 1900])
+    """
+    fs, _ = filesystem(root)
+    parts = []
+    for file in split_files(root, split):
+        with fs.open_input_file(file) as f:
+            table = pq.read_table(f, columns=[*COLUMNS, "sequence", "track_id"])
+        arrays = schema.as_arrays(table)
+        track = np.char.add(np.asarray(arrays.pop("sequence"), dtype=str), np.char.add("/", np.asarray(arrays.pop("track_id"), dtype=str)))
+        real = arrays["step_mask"]
+        parts.append(({k: v[real] for k, v in arrays.items()}, track[real]))
+    if not parts:
+        raise FileNotFoundError(f"{root}/{split}: split {split!r} has no Parquet files")
+    arrays = {k: np.concatenate([p[0][k] for p in parts]) for k in parts[0][0]}
+    track = np.concatenate([p[1] for p in parts])
+    names, index = np.unique(track, return_inverse=True)
+    order = np.lexsort((arrays["timestamp"], index))
+    arrays, index = {k: v[order] for k, v in arrays.items()}, index[order]
+    lengths = np.bincount(index, minlength=len(names))
+    position = np.arange(len(index)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    n, steps = len(names), int(lengths.max())
+    fields = {}
+    for name, (key, shape) in COLUMNS.items():
+        value = arrays[name]
+        fill = np.eye(4) if name == "R" else 0
+        out = np.empty((n, steps) + value.shape[1:], dtype=value.dtype)
+        out[...] = fill
+        out[index, position] = value
+        fields[key] = out.reshape((n, steps) + shape)
+    timestamp = fields[COLUMNS["timestamp"][0]]
+    dt = np.full((n, steps), gap_dt)
+    gaps = np.diff(timestamp, axis=1) * 1e-6
+    dt[:, 1:] = np.where(np.arange(1, steps)[None, :] < lengths[:, None], gaps, gap_dt)
+    dt[:, 0] = 0.0
+    fields[keys.DT] = dt
+    fields[keys.IS_INIT] = (np.arange(steps)[None, :, None] == 0) & np.ones((n, 1, 1), bool)
+    tensors = {}
+    for name, (key, _) in COLUMNS.items():
+        tensor = torch.from_numpy(np.ascontiguousarray(fields[key]))
+        tensors[key] = tensor.to(dtype) if name in FLOAT_COLUMNS else tensor.to(torch.int64) if tensor.dtype in (
+            torch.int8, torch.int16, torch.int32) else tensor
+    return TensorDict(tensors, batch_size=[n, steps])

@@ -34,6 +34,10 @@ OBSERVED = slice(0, MEASUREMENT_DIM)  # H = [I_4 0]: the measurement observes th
 MEASUREMENT_Z = ("measurement", "z")  # [*B, P, 4]
 MEASUREMENT_R = ("measurement", "R")  # [*B, P, 4, 4]
 MEASUREMENT_MASK = ("measurement", "mask")  # [*B, P] bool: which points are real
+# [*B] int, optional: how many velocity directions the step's points inform (0-2; a single
+# detection's Doppler informs the radial one only). A step's NIS has 2 + rank degrees of
+# freedom; absent means 2 (all of the 4-D measurement informative).
+MEASUREMENT_VELOCITY_RANK = ("measurement", "velocity_rank")
 DT = "dt"  # [*B] seconds since the track's previous step
 IS_INIT = "is_init"  # [*B, 1] bool: this step starts a track (torchrl's convention)
 

@@ -1,10 +1,17 @@
 """The paper's metrics as a torchmetrics ``Metric``, so they reduce correctly across processes.
 
-Definitions (DESIGN.md, "Metrics"): per-component error ``x̃ = x − x̂``; MAE = mean ``|x̃|``;
-σ = standard deviation of ``|x̃|`` (population, ddof 0); RMSE per quantity =
-``sqrt(mean(x̃² + ỹ²))`` for position, velocity and acceleration; NEES ``x̃ᵀP⁻¹x̃`` and NIS
-``νᵀS⁻¹ν`` on the 4-D position+velocity block, each judged against the two-sided 95% χ²
-interval of its dof; covariance volume ``sqrt(det P_pv)``.
+Definitions (docs/design.md, "Metrics"): per-component error ``x̃ = x − x̂``; MAE = mean
+``|x̃|``; σ = standard deviation of the signed error ``x̃`` (population, ddof 0); RMSE per
+quantity = ``sqrt(mean(x̃² + ỹ²))`` for position, velocity and acceleration; NEES ``x̃ᵀP⁻¹x̃``
+on the 4-D position+velocity block (and its position and velocity parts) against the
+two-sided 95% χ² interval of 4 (2) dof; covariance volume ``sqrt(det P_pv)``.
+
+NIS is per step, after the step's updates: the step's points fused by their information
+(``R̄ = (Σ R_j⁻¹)⁻¹``, ``z̄ = R̄ Σ R_j⁻¹ z_j``, one update equal to the b sequential ones of a
+linear filter) against the prior, ``ν = z̄ − H x⁻``, ``S = H P⁻ Hᵀ + R̄``, judged with the
+degrees of freedom the measurement informs (``2 + velocity_rank``: a single detection's
+Doppler leaves the tangential velocity uninformed). The per-update NIS of each sequential
+update is kept as ``nis_update_*``.
 
 Everything is masked: padded steps (``step_mask``), unknown target components
 (``("target", "mask")``), covariance entries the estimator does not know
@@ -22,6 +29,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from estimators import keys
+from estimators.linalg import fused_measurement
 
 QUANTITIES = {"position": keys.POSITION, "velocity": keys.VELOCITY, "acceleration": keys.ACCELERATION}
 PV = slice(0, 4)  # position+velocity block
@@ -101,20 +109,22 @@ class EstimationMetrics(Metric):
         self.keep_traces = keep_traces
         # NEES and NIS are both on the 4-D position+velocity block: one interval serves both.
         self.interval = chi2_interval(4, probability)
+        self.intervals = {dof: chi2_interval(dof, probability) for dof in (1, 2, 3, 4)}
         f64 = torch.float64
         zeros6 = torch.zeros(6, dtype=f64)
         self.add_state("component_count", zeros6.clone(), dist_reduce_fx="sum")
         self.add_state("abs_error_sum", zeros6.clone(), dist_reduce_fx="sum")
+        self.add_state("error_sum", zeros6.clone(), dist_reduce_fx="sum")
         self.add_state("squared_error_sum", zeros6.clone(), dist_reduce_fx="sum")
         for name in QUANTITIES:
             self.add_state(f"{name}_count", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
             self.add_state(f"{name}_squared_sum", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
-        for name in ("nees", "nis", "volume"):
+        for name in ("nees", "nees_position", "nees_velocity", "nis", "nis_update", "volume"):
             self.add_state(f"{name}_count", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
             self.add_state(f"{name}_sum", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
             self.add_state(f"{name}_failed", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
-        self.add_state("nees_inside", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
-        self.add_state("nis_inside", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
+            self.add_state(f"{name}_inside", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
+        self.add_state("nis_dof_sum", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
         if keep_traces:
             for name in ("trace_position_se", "trace_velocity_se", "trace_nees", "trace_nis", "trace_log_volume"):
                 self.add_state(name, [], dist_reduce_fx="cat")
@@ -128,9 +138,11 @@ class EstimationMetrics(Metric):
         target_known = td.get(keys.TARGET_MASK).bool() & step_mask[..., None]
         estimate = td.get(keys.POSTERIOR_STATE).to(f64)
         error = torch.where(target_known, target - estimate, torch.zeros_like(target))
-        self.component_count += target_known.sum(tuple(range(len(batch)))).to(f64)
-        self.abs_error_sum += error.abs().sum(tuple(range(len(batch))))
-        self.squared_error_sum += error.square().sum(tuple(range(len(batch))))
+        over_batch = tuple(range(len(batch)))
+        self.component_count += target_known.sum(over_batch).to(f64)
+        self.error_sum += error.sum(over_batch)
+        self.abs_error_sum += error.abs().sum(over_batch)
+        self.squared_error_sum += error.square().sum(over_batch)
         per_step = {}
         for name, part in QUANTITIES.items():
             both = target_known[..., part].all(-1)
@@ -139,7 +151,7 @@ class EstimationMetrics(Metric):
             getattr(self, f"{name}_squared_sum").add_(squared[both].sum())
             per_step[name] = torch.where(both, squared, torch.full_like(squared, float("nan")))
 
-        # NEES on the position+velocity block where the target and the block are known.
+        # NEES on the position+velocity block (and its two parts) where the target and the block are known.
         covariance = td.get(keys.POSTERIOR_COVARIANCE).to(f64)[..., PV, PV]
         known = td.get(keys.POSTERIOR_COVARIANCE_KNOWN, None)
         block_known = torch.ones(batch, dtype=torch.bool, device=td.device) if known is None else known[..., PV, PV].all((-1, -2))
@@ -148,25 +160,41 @@ class EstimationMetrics(Metric):
         volume_valid = step_mask & block_known
         nees_valid = volume_valid & target_known[..., PV].all(-1)
         self._accumulate("nees", nees, nees_valid & positive, (nees_valid & ~positive).sum(), self.interval)
+        for name, part in (("nees_position", keys.POSITION), ("nees_velocity", keys.VELOCITY)):
+            value, _, ok = mahalanobis(error[..., part], covariance[..., part, part])
+            self._accumulate(name, value, nees_valid & ok, (nees_valid & ~ok).sum(), self.intervals[2])
         self._accumulate("volume", log_volume, volume_valid & positive, (volume_valid & ~positive).sum(), None)
 
-        # NIS over the updates that happened.
+        # Per-update NIS over the sequential updates that happened.
         residual = td.get(keys.INNOVATION_RESIDUAL).to(f64)
         innovation_cov = td.get(keys.INNOVATION_COVARIANCE).to(f64)
         updated = td.get(keys.INNOVATION_MASK).bool() & step_mask[..., None]
         eye4 = torch.eye(4, dtype=f64, device=td.device)
-        nis, _, nis_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
-        self._accumulate("nis", nis, updated & nis_positive, (updated & ~nis_positive).sum(), self.interval)
+        nis_update, _, update_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
+        self._accumulate("nis_update", nis_update, updated & update_positive, (updated & ~update_positive).sum(), self.interval)
+
+        # Per-step NIS: the step's updated points fused into one measurement, against the prior
+        # (needs the measurement and the prior beside the outputs; left out where absent).
+        if td.get(keys.MEASUREMENT_Z, None) is not None and td.get(keys.PRIOR_STATE, None) is not None:
+            nis, nis_ok, dof = step_nis(td, updated)
+        else:
+            nis = dof = torch.zeros(batch, dtype=f64, device=td.device)
+            nis_ok = torch.zeros(batch, dtype=torch.bool, device=td.device)
+        is_init = td.get(keys.IS_INIT, None)
+        # A track's first step has no prediction to test: its prior is its own first point.
+        nis_valid = updated.any(-1) & (True if is_init is None else ~is_init[..., 0].bool())
+        self._accumulate("nis", nis, nis_valid & nis_ok, (nis_valid & ~nis_ok).sum(), None)
+        counted = nis_valid & nis_ok
+        self.nis_dof_sum.add_(dof[counted].sum())
+        for d, (lo, hi) in self.intervals.items():
+            self.nis_inside.add_((counted & (dof == d) & (nis >= lo) & (nis <= hi)).sum())
 
         if self.keep_traces:
             nan = float("nan")
             self.trace_position_se.append(per_step["position"][step_mask])
             self.trace_velocity_se.append(per_step["velocity"][step_mask])
             self.trace_nees.append(torch.where(nees_valid & positive, nees, nan)[step_mask])
-            # One NIS per step: the mean over the step's updates (NaN where none happened).
-            n_updates = (updated & nis_positive).sum(-1)
-            nis_mean = torch.where(updated & nis_positive, nis, 0.0).sum(-1) / n_updates.clamp_min(1)
-            self.trace_nis.append(torch.where(n_updates > 0, nis_mean, nan)[step_mask])
+            self.trace_nis.append(torch.where(counted, nis, nan)[step_mask])
             self.trace_log_volume.append(torch.where(volume_valid & positive, log_volume, nan)[step_mask])
 
     def _accumulate(self, name: str, values: Tensor, valid: Tensor, failed: Tensor, interval) -> None:
@@ -192,13 +220,13 @@ class EstimationMetrics(Metric):
             mae = ratio(self.abs_error_sum[i], n)
             mean_sq = ratio(self.squared_error_sum[i], n)
             result[f"mae_{component}"] = mae
-            result[f"sigma_{component}"] = max(mean_sq - mae * mae, 0.0) ** 0.5 if n > 0 else nan
-        result["nees_mean"] = ratio(self.nees_sum, self.nees_count)
-        result["nees_inside_95"] = ratio(self.nees_inside, self.nees_count)
-        result["nees_not_positive_definite"] = self.nees_failed.item()
-        result["nis_mean"] = ratio(self.nis_sum, self.nis_count)
-        result["nis_inside_95"] = ratio(self.nis_inside, self.nis_count)
-        result["nis_not_positive_definite"] = self.nis_failed.item()
+            mean = ratio(self.error_sum[i], n)
+            result[f"sigma_{component}"] = max(mean_sq - mean * mean, 0.0) ** 0.5 if n > 0 else nan
+        for name in ("nees", "nees_position", "nees_velocity", "nis", "nis_update"):
+            result[f"{name}_mean"] = ratio(getattr(self, f"{name}_sum"), getattr(self, f"{name}_count"))
+            result[f"{name}_inside_95"] = ratio(getattr(self, f"{name}_inside"), getattr(self, f"{name}_count"))
+            result[f"{name}_not_positive_definite"] = getattr(self, f"{name}_failed").item()
+        result["nis_dof_mean"] = ratio(self.nis_dof_sum, self.nis_count)  # the mean a consistent filter's NIS has
         mean_log_volume = ratio(self.volume_sum, self.volume_count)
         result["covariance_volume_geomean"] = math.exp(mean_log_volume) if mean_log_volume == mean_log_volume else nan
         return result
@@ -220,3 +248,23 @@ class EstimationMetrics(Metric):
             "nis": cat(self.trace_nis),
             "log_covariance_volume": cat(self.trace_log_volume),
         }
+
+
+def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-step NIS of the updated points fused (:func:`fused_measurement`) against the prior.
+
+    Returns ``(nis, ok, dof)``, each ``[*B]``: ``ok`` where the prior's observed block and
+    ``S`` are known and positive definite; ``dof = 2 + velocity_rank`` (4 without the key).
+    """
+    f64 = torch.float64
+    z, R = td.get(keys.MEASUREMENT_Z).to(f64), td.get(keys.MEASUREMENT_R).to(f64)
+    fused_z, fused_R, _ = fused_measurement(z, R, updated)
+    prior_state = td.get(keys.PRIOR_STATE).to(f64)[..., keys.OBSERVED]
+    prior_cov = td.get(keys.PRIOR_COVARIANCE).to(f64)[..., keys.OBSERVED, keys.OBSERVED]
+    finite = torch.isfinite(prior_cov).all((-1, -2)) & torch.isfinite(prior_state).all(-1)
+    eye = torch.eye(4, dtype=f64, device=z.device)
+    innovation_cov = torch.where(finite[..., None, None], prior_cov + fused_R, eye)
+    nis, _, positive = mahalanobis(torch.nan_to_num(fused_z - prior_state), innovation_cov)
+    rank = td.get(keys.MEASUREMENT_VELOCITY_RANK, None)
+    dof = torch.full_like(nis, 4.0) if rank is None else 2.0 + rank.to(f64).clamp(0, 2)
+    return nis, finite & positive, dof

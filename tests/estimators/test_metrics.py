@@ -42,7 +42,19 @@ def _fixed_case():
     step_mask = np.ones((B, T), bool)
     step_mask[2, 3] = False  # padded step
     innovation_mask = rng.random((B, T, P)) < 0.7
+    prior_state = target + rng.normal(scale=0.7, size=(B, T, 6))
+    Pa = rng.normal(size=(B, T, 6, 6))
+    prior_cov = Pa @ np.swapaxes(Pa, -1, -2) + np.eye(6)
+    z = rng.normal(size=(B, T, P, 4))
+    Ra = rng.normal(size=(B, T, P, 4, 4))
+    R = Ra @ np.swapaxes(Ra, -1, -2) + 0.3 * np.eye(4)
+    is_init = np.zeros((B, T, 1), bool)
+    is_init[:, 0] = True
+    velocity_rank = rng.integers(0, 3, (B, T))
     td = TensorDict({
+        keys.PRIOR_STATE: torch.tensor(prior_state), keys.PRIOR_COVARIANCE: torch.tensor(prior_cov),
+        keys.MEASUREMENT_Z: torch.tensor(z), keys.MEASUREMENT_R: torch.tensor(R), keys.IS_INIT: torch.tensor(is_init),
+        keys.MEASUREMENT_VELOCITY_RANK: torch.tensor(velocity_rank),
         keys.TARGET_STATE: torch.tensor(target), keys.TARGET_MASK: torch.tensor(target_mask),
         keys.POSTERIOR_STATE: torch.tensor(estimate), keys.POSTERIOR_COVARIANCE: torch.tensor(cov),
         keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones(B, T, 6, 6, dtype=torch.bool),
@@ -50,7 +62,8 @@ def _fixed_case():
         keys.INNOVATION_MASK: torch.tensor(innovation_mask), keys.STEP_MASK: torch.tensor(step_mask),
     }, batch_size=[B, T])
     return td, dict(target=target, estimate=estimate, cov=cov, residual=residual, S=S, target_mask=target_mask,
-                    step_mask=step_mask, innovation_mask=innovation_mask)
+                    step_mask=step_mask, innovation_mask=innovation_mask, prior_state=prior_state, prior_cov=prior_cov,
+                    z=z, R=R, is_init=is_init[..., 0], velocity_rank=velocity_rank)
 
 
 def test_metrics_equal_numpy():
@@ -62,9 +75,9 @@ def test_metrics_equal_numpy():
     err = a["target"] - a["estimate"]
     known = a["target_mask"] & a["step_mask"][..., None]
     for i, name in enumerate(keys.STATE_NAMES):
-        e = np.abs(err[..., i][known[..., i]])
-        assert result[f"mae_{name}"] == pytest.approx(e.mean(), rel=1e-12)
-        assert result[f"sigma_{name}"] == pytest.approx(e.std(), rel=1e-9)
+        e = err[..., i][known[..., i]]
+        assert result[f"mae_{name}"] == pytest.approx(np.abs(e).mean(), rel=1e-12)
+        assert result[f"sigma_{name}"] == pytest.approx(e.std(), rel=1e-9)  # of the signed error
     for name, part in (("position", slice(0, 2)), ("velocity", slice(2, 4)), ("acceleration", slice(4, 6))):
         both = known[..., part].all(-1)
         assert result[f"{name}_rmse"] == pytest.approx(np.sqrt((err[..., part] ** 2).sum(-1)[both].mean()), rel=1e-12)
@@ -72,10 +85,29 @@ def test_metrics_equal_numpy():
     nees = np.einsum("...i,...ij,...j->...", err[..., :4], np.linalg.inv(a["cov"][..., :4, :4]), err[..., :4])[pv]
     assert result["nees_mean"] == pytest.approx(nees.mean(), rel=1e-10)
     assert result["nees_inside_95"] == pytest.approx(((nees >= 0.484) & (nees <= 11.143)).mean())
+    for name, part, in (("nees_position", slice(0, 2)), ("nees_velocity", slice(2, 4))):
+        part_nees = np.einsum("...i,...ij,...j->...", err[..., part], np.linalg.inv(a["cov"][..., part, part]), err[..., part])[pv]
+        assert result[f"{name}_mean"] == pytest.approx(part_nees.mean(), rel=1e-10)
     upd = a["innovation_mask"] & a["step_mask"][..., None]
     nis = np.einsum("...i,...ij,...j->...", a["residual"], np.linalg.inv(a["S"]), a["residual"])[upd]
-    assert result["nis_mean"] == pytest.approx(nis.mean(), rel=1e-10)
-    assert result["nis_inside_95"] == pytest.approx(((nis >= 0.484) & (nis <= 11.143)).mean())
+    assert result["nis_update_mean"] == pytest.approx(nis.mean(), rel=1e-10)
+    assert result["nis_update_inside_95"] == pytest.approx(((nis >= 0.484) & (nis <= 11.143)).mean())
+    # Step NIS: the updated points fused by information, against the prior, 2 + rank dof.
+    step_nis, dofs = [], []
+    for b, t in zip(*np.nonzero(upd.any(-1) & ~a["is_init"])):
+        used = upd[b, t]
+        info = [np.linalg.inv(a["R"][b, t, j]) for j in np.flatnonzero(used)]
+        fused_R = np.linalg.inv(sum(info))
+        fused_z = fused_R @ sum(i @ a["z"][b, t, j] for i, j in zip(info, np.flatnonzero(used)))
+        nu = fused_z - a["prior_state"][b, t, :4]
+        step_nis.append(nu @ np.linalg.inv(a["prior_cov"][b, t, :4, :4] + fused_R) @ nu)
+        dofs.append(2 + a["velocity_rank"][b, t])
+    step_nis, dofs = np.array(step_nis), np.array(dofs)
+    assert result["nis_mean"] == pytest.approx(step_nis.mean(), rel=1e-9)
+    assert result["nis_dof_mean"] == pytest.approx(dofs.mean(), rel=1e-12)
+    bounds = {d: chi2_interval(d) for d in (2, 3, 4)}
+    inside = [bounds[d][0] <= v <= bounds[d][1] for v, d in zip(step_nis, dofs)]
+    assert result["nis_inside_95"] == pytest.approx(np.mean(inside))
     volume = np.sqrt(np.linalg.det(a["cov"][..., :4, :4]))[a["step_mask"]]
     assert result["covariance_volume_geomean"] == pytest.approx(np.exp(np.log(volume).mean()), rel=1e-10)
 
