@@ -111,18 +111,21 @@ class Estimator(TensorDictModuleBase):
         """The spec of one step's outputs for ``batch_shape`` tracks and ``n_points`` points."""
         return keys.output_spec(batch_shape, n_points, dtype, device, self.state_spec(batch_shape, dtype, device))
 
-    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None) -> TensorDictBase:
+    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None,
+                     out_keys: Sequence | None = None) -> TensorDictBase:
         """Steps over the last batch dim of ``sequence``, carrying ``state_keys``; see
         :func:`~estimators.rollout.rollout`. Subclasses may override it with a faster path
-        that gives the same result."""
+        that gives the same result, and may skip work for outputs outside ``out_keys``
+        (None: all of :attr:`out_keys`)."""
         outputs, carried = [], state
+        wanted = self.out_keys if out_keys is None else list(out_keys)
         for t in range(sequence.batch_size[-1]):
             step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)
             if carried is not None:
                 step.update(carried)
             out = self(step)
             carried = out.select(*self.state_keys)
-            outputs.append(out.select(*self.out_keys))
+            outputs.append(out.select(*wanted))
         return torch.stack(outputs, dim=sequence.batch_dims - 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -49,6 +49,12 @@ from estimators.kalman import initial_estimate
 from estimators.motion import ConstantAcceleration, MotionModel
 from estimators.validation import check_step_inputs
 
+# The outputs that need the covariances the gains imply (run_sequence's ``covariances``).
+COVARIANCE_OUTPUT_KEYS = (
+    keys.PRIOR_COVARIANCE, keys.POSTERIOR_COVARIANCE, keys.POSTERIOR_COVARIANCE_KNOWN, keys.INNOVATION_COVARIANCE,
+    keys.INNOVATION_LOG_LIKELIHOOD, keys.KALMANNET_COVARIANCE_VALID, keys.KALMANNET_INNOVATION_VALID,
+)
+
 M, N = keys.STATE_DIM, keys.MEASUREMENT_DIM
 FEATURE_EPS = 1e-12  # the reference's eps of F.normalize
 
@@ -322,7 +328,8 @@ class KalmanNet(Estimator):
             out.update(self._covariance_outputs(out.pop("gains"), out.pop("residuals"), R, updates, is_init, init_cov))
         return {k: v.reshape(torch.Size([*batch, *v.shape[1:]])) for k, v in out.items()}
 
-    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None, covariances: bool = True) -> TensorDictBase:
+    def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None, covariances: bool = True,
+                     out_keys=None) -> TensorDictBase:
         """The fast path of :func:`~estimators.rollout.rollout`: same result, less per-step work.
 
         Everything that does not depend on the recurrence (initial estimates, ``F(dt)``,
@@ -341,6 +348,9 @@ class KalmanNet(Estimator):
                 schema's full output). Training on a state loss does not need them: False
                 leaves out the covariance, log-likelihood and validity keys (about a third
                 of the inference time at batch 256) and keeps states, residuals and gains.
+            out_keys: the outputs wanted (None: all); the covariances are computed only if
+                one of them is wanted (``covariances`` and ``out_keys`` must both ask), so
+                a state loss trains on the training kernel.
 
         Returns:
             ``[*B, T]`` tensordict with ``out_keys``, equal to ``rollout(self, sequence)``.
@@ -353,6 +363,8 @@ class KalmanNet(Estimator):
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
         z = sequence.get(keys.MEASUREMENT_Z)
         self._check_dtype(z)
+        if out_keys is not None:
+            covariances = covariances and any(k in COVARIANCE_OUTPUT_KEYS for k in out_keys)
         batch, steps, n_points = sequence.batch_size[:-1], z.shape[-3], z.shape[-2]
         z = z.reshape(-1, steps, n_points, N)
         R = sequence.get(keys.MEASUREMENT_R).reshape(-1, steps, n_points, N, N)
@@ -378,7 +390,9 @@ class KalmanNet(Estimator):
             else:
                 stacked.update({keys.KALMANNET_GAIN: gains, keys.INNOVATION_RESIDUAL: residuals})
         shape = (*batch, steps)
-        return TensorDict({k: v.reshape(*shape, *v.shape[2:]) for k, v in stacked.items()}, batch_size=shape, device=sequence.device)
+        wanted = stacked.keys() if out_keys is None else [k for k in out_keys if k in stacked]
+        return TensorDict({k: stacked[k].reshape(*shape, *stacked[k].shape[2:]) for k in wanted}, batch_size=shape,
+                          device=sequence.device)
 
     def _loop_recurrence(self, z, updates, transition, is_init, init_state, carry) -> dict:
         """The recurrence over ``[N, T, ...]`` sequences in torch, a Python loop over time."""

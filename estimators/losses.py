@@ -165,6 +165,9 @@ class DistanceWeightedLoss(nn.Module):
         self.step_mask_key = step_mask_key
         self.weights = dict(near_range=near_range, far_range=far_range, near_weight=near_weight, far_weight=far_weight)
 
+    # The estimator outputs the loss reads (the trainer asks the estimator for these only).
+    estimate_keys = (keys.POSTERIOR_STATE,)
+
     def forward(self, tensordict: TensorDictBase) -> Tensor:
         needed = (keys.POSTERIOR_STATE, keys.TARGET_STATE, keys.TARGET_RANGE)
         for key in needed + ((self.step_mask_key,) if self.step_mask_key is not None else ()):

@@ -20,7 +20,9 @@ from estimators.losses import DistanceWeightedLoss
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
 
-TARGET_KEYS = ("target", keys.STEP_MASK)
+# What the loss and the metrics read beside the estimator's outputs (the step NIS fuses the
+# step's measurement points).
+TARGET_KEYS = ("target", keys.STEP_MASK, "measurement", keys.IS_INIT)
 
 
 class EstimatorTask(L.LightningModule):
@@ -92,9 +94,10 @@ class EstimatorTask(L.LightningModule):
     def configure_optimizers(self):
         return torch.optim.Adam(self.learnable_parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
 
-    def forward(self, batch: TensorDictBase) -> TensorDictBase:
-        """Roll the estimator over a ``[B, K]`` batch; outputs beside the batch's targets."""
-        return rollout(self.estimator, batch).update(batch.select(*TARGET_KEYS, strict=False))
+    def forward(self, batch: TensorDictBase, out_keys=None) -> TensorDictBase:
+        """Roll the estimator over a ``[B, K]`` batch; outputs (``out_keys``, default all) beside
+        the batch's targets."""
+        return rollout(self.estimator, batch, out_keys=out_keys).update(batch.select(*TARGET_KEYS, strict=False))
 
     def _all_ranks(self, decision: bool) -> bool:
         return bool(self.trainer.strategy.reduce_boolean_decision(decision, all=True))
@@ -106,7 +109,8 @@ class EstimatorTask(L.LightningModule):
 
     def training_step(self, batch: TensorDictBase, batch_idx: int):
         optimiser = self.optimizers()
-        loss = self.loss(self(batch))
+        # Only what the loss reads: KalmanNet then trains on its kernel, without implied covariances.
+        loss = self.loss(self(batch, out_keys=getattr(self.loss, "estimate_keys", None)))
         if not self._all_ranks(math.isfinite(loss.item())):
             return self._skip("loss")
         optimiser.zero_grad(set_to_none=True)
