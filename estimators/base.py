@@ -13,7 +13,7 @@ import warnings
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data import Composite
@@ -23,7 +23,7 @@ from estimators.validation import check_step_inputs
 
 
 class Estimator(TensorDictModuleBase):
-    """Base class of the schema's estimators (see DESIGN.md, "The schema").
+    """Base class of the schema's estimators (see docs/design.md, "The schema").
 
     Args:
         validate: check every step's inputs (cheap; switch off for a trusted hot path).
@@ -92,6 +92,29 @@ class Estimator(TensorDictModuleBase):
         """
         raise NotImplementedError
 
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict) -> dict | None:
+        """Whole-sequence outputs ``[N, T, ...]`` on a fast differentiable path (flat ``[N, T]``
+        inputs, ``carry`` the previous step's ``state_keys`` or empty), or None where there is
+        none; :meth:`run_sequence` takes it when gradients are wanted. Estimators without one
+        keep this default (the step-by-step reference)."""
+        return None
+
+    def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> dict | None:
+        if type(self).differentiable_sequence is Estimator.differentiable_sequence:
+            return None
+        if self.validate:
+            check_step_inputs(sequence)
+            if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
+                raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
+        batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
+        flat = lambda t: t.reshape(-1, steps, *t.shape[len(batch) + 1:])  # noqa: E731
+        carry = {} if state is None else {k: state.get(k).reshape(-1, *state.get(k).shape[len(batch):]) for k in self.state_keys}
+        outputs = self.differentiable_sequence(*(flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS[:4]),
+                                               flat(sequence.get(keys.IS_INIT))[..., 0], carry)
+        if outputs is None:
+            return None
+        return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
+
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
         """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does
         not apply; estimators without a kernel keep this default."""
@@ -117,8 +140,12 @@ class Estimator(TensorDictModuleBase):
         :func:`~estimators.rollout.rollout`. Subclasses may override it with a faster path
         that gives the same result, and may skip work for outputs outside ``out_keys``
         (None: all of :attr:`out_keys`)."""
-        outputs, carried = [], state
         wanted = self.out_keys if out_keys is None else list(out_keys)
+        if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
+            fast = self._differentiable_sequence(sequence, state)
+            if fast is not None:
+                return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
+        outputs, carried = [], state
         for t in range(sequence.batch_size[-1]):
             step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)
             if carried is not None:

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 from torchrl.data import Unbounded
 
-from estimators import keys, native
+from estimators import dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.kalman import checked_initial_acceleration_std, initial_estimate, predict_entries, schema_outputs, update_entries
@@ -159,6 +159,15 @@ class IMM(Estimator):
             return None
         return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
+
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
+        if type(self) is not IMM or self.compile:
+            return None
+        try:
+            return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
+                                 is_init, self.initial_acceleration_std**2, carry)
+        except dense.Unfactorable:  # the reference step repairs such tracks in float64
+            return None
 
     def step(self, z, R, mask, dt, is_init, state):
         r = len(self.models)

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import keys, native
+from estimators import dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.motion import ConstantAcceleration, MotionModel
@@ -194,6 +194,15 @@ class KalmanFilter(Estimator):
         if type(self) is not KalmanFilter or not native.applicable([*inputs, *state.values()], [self.motion]):
             return None
         return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
+
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
+        # Subclasses change the equations (the oracle's known input): they keep the reference.
+        if type(self) is not KalmanFilter or self.compile:
+            return None
+        try:
+            return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
+        except dense.Unfactorable:  # the reference step repairs such tracks in float64
+            return None
 
     def step(self, z, R, mask, dt, is_init, state):
         x, P, used = self.initial_entries(z, R, mask, state)

@@ -1,0 +1,98 @@
+"""The dense differentiable path equals the reference step on every output and gradient."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, rollout
+from estimators.testing import random_sequence
+
+
+def _imm() -> IMM:
+    models = [ConstantVelocity(0.5, learnable=True), ConstantAcceleration(0.7, learnable=True),
+              ConstantTurn(0.35, 0.4, learnable=True)]
+    return IMM(models=models, learnable_transition=True).double()
+
+
+def _kf() -> KalmanFilter:
+    return KalmanFilter(ConstantAcceleration(0.6, learnable=True), initial_acceleration_std=2.0).double()
+
+
+def _reference(estimator):
+    """The same estimator made to take the step-by-step reference path."""
+    estimator.differentiable_sequence = lambda *args: None
+    return estimator
+
+
+def _loss(out):
+    return (out[keys.POSTERIOR_STATE].square().sum() + out[keys.INNOVATION_LOG_LIKELIHOOD].sum()
+            + out[keys.PRIOR_COVARIANCE].diagonal(dim1=-2, dim2=-1).log().sum())
+
+
+@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+def test_dense_path_equals_the_reference_step(make):
+    # 2-D batch, three points with masked ones, missed steps and mid-sequence resets.
+    seq = random_sequence(batch=6, steps=14, n_points=3, dtype=torch.float64, seed=3).reshape(2, 3, 14)
+    is_init = seq[keys.IS_INIT].clone()
+    is_init[0, 1, 7] = True
+    seq[keys.IS_INIT] = is_init
+    fast, reference = make(), _reference(make())
+    outputs = [rollout(model, seq) for model in (fast, reference)]
+    assert set(outputs[0].keys(True, True)) == set(outputs[1].keys(True, True))
+    for key in outputs[1].keys(True, True):
+        torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-10, atol=1e-10, msg=str(key))
+    gradients = [torch.autograd.grad(_loss(out), [p for p in model.parameters() if p.requires_grad])
+                 for out, model in zip(outputs, (fast, reference))]
+    for fast_grad, reference_grad in zip(*gradients):
+        torch.testing.assert_close(fast_grad, reference_grad, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+def test_dense_path_continues_from_carried_state(make):
+    seq = random_sequence(batch=4, steps=12, n_points=2, dtype=torch.float64, seed=5)
+    fast, reference = make(), _reference(make())
+    whole = rollout(reference, seq)
+    first = rollout(fast, seq[:, :5])
+    second = rollout(fast, seq[:, 5:], state=first[:, -1])
+    torch.testing.assert_close(torch.cat([first, second], 1)[keys.POSTERIOR_STATE], whole[keys.POSTERIOR_STATE])
+
+
+def test_dense_imm_gradcheck_wrt_noise_and_transition_logits():
+    seq = random_sequence(batch=2, steps=4, n_points=2, dtype=torch.float64, seed=7)
+    imm = _imm()
+    inputs = [seq[k] for k in (keys.MEASUREMENT_Z, keys.MEASUREMENT_R, keys.MEASUREMENT_MASK, keys.DT)]
+
+    def loss_of(log_std, logits):
+        # Fresh models whose noise is the perturbed input (gradcheck needs plain tensors).
+        models = [type(m)(*((m.turn_rate,) if isinstance(m, ConstantTurn) else ()), noise_std=1.0) for m in imm.models]
+        for model, value in zip(models, log_std):
+            del model.log_noise_std
+            model.log_noise_std = value
+        out = dense.run_imm(models, torch.softmax(logits, -1), imm.initial_probabilities, *inputs,
+                            seq[keys.IS_INIT][..., 0], imm.initial_acceleration_std**2)
+        return _loss(out)
+
+    log_std = torch.tensor([0.1, -0.3, 0.2], dtype=torch.float64, requires_grad=True)
+    logits = imm.transition_logits.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(loss_of, (log_std, logits))
+
+
+def test_training_takes_the_dense_path_and_an_unfactorable_batch_falls_back(monkeypatch):
+    seq = random_sequence(batch=3, steps=6, n_points=2, dtype=torch.float64, seed=9)
+    calls = []
+    real_update = dense.update
+    monkeypatch.setattr(dense, "update", lambda *a: calls.append(1) or real_update(*a))
+    rollout(_imm(), seq)
+    assert calls  # gradients wanted: the dense path ran
+    calls.clear()
+    with torch.no_grad():
+        rollout(_imm(), seq)
+    assert not calls  # no gradient: the step path (native kernel where built)
+
+    def unfactorable(*args):
+        raise dense.Unfactorable("test")
+
+    monkeypatch.setattr(dense, "update", unfactorable)
+    out = rollout(_imm(), seq)  # redone on the reference path
+    torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_imm()), seq)[keys.POSTERIOR_STATE])
