@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 STEPS = 100
-N_POINTS = 1  # one 4-D point per step, the peers' setting (DESIGN.md "Speed")
+N_POINTS = 1  # one 4-D point per step, the peers' setting (docs/design.md "Speed")
 
 
 def make_estimator(name: str, dtype: torch.dtype, compile: bool, native: bool):

@@ -6,7 +6,7 @@ points per step, training (forward, the paper's loss, backward, Adam step) and i
 on the fused CPU kernels of :mod:`estimators.native` where they are built and on the torch
 path (``train_torch``, ``infer_torch``, the same weights), all in one run, and prints them
 beside the reference
-KalmanNet's numbers on this class of machine (DESIGN.md, "Speed") as ratios. The network's
+KalmanNet's numbers on this class of machine (docs/design.md, "Speed") as ratios. The network's
 FLOP/s is printed beside a plain 2048³ float32 matmul and an FC2-shaped product measured in
 the same run, so the distance to the machine's limit is visible.
 
@@ -35,7 +35,7 @@ from estimators.losses import distance_weighted_position_mse
 from estimators.testing import random_sequence
 
 # The reference implementation (batched over sequences, Python loop over time), one point
-# per step, T = 100, on a 2-core x86 VM with torch CPU and 2 threads (DESIGN.md, "Speed").
+# per step, T = 100, on a 2-core x86 VM with torch CPU and 2 threads (docs/design.md, "Speed").
 REFERENCE = {("train", 32): 136.0, ("train", 256): 446.0, ("infer", 32): 483.0, ("infer", 256): 1521.0}
 TARGET_RATIO = {("train", 32): 3.0, ("train", 256): 2.0, ("infer", 32): 3.0, ("infer", 256): 3.0}
 

@@ -1,4 +1,4 @@
-"""The covariances a Kalman gain implies, given ``R`` (DESIGN.md, "Covariance implied by the gain").
+"""The covariances a Kalman gain implies, given ``R`` (docs/design.md, "Covariance implied by the gain").
 
 KalmanNet outputs a gain ``K`` but no covariance. With ``H = [I₄ 0]`` and ``R`` known, the
 Kalman relations ``K = P⁻Hᵀ S⁻¹`` and ``S = HP⁻Hᵀ + R`` can be solved for everything that

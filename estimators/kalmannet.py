@@ -2,7 +2,7 @@
 
 The prior comes from an injected motion model, ``x⁻ = F(dt) x⁺``; each real point of a
 step is one sequential update ``x⁺ = x⁻ + K(z − Hx⁻)`` whose gain ``K`` the
-:class:`GainNetwork` computes from four L2-normalised features (DESIGN.md, "KalmanNet
+:class:`GainNetwork` computes from four L2-normalised features (docs/design.md, "KalmanNet
 facts"):
 
 * F1 ``z − z_last``: this point minus the measurement of the last update;
@@ -74,7 +74,7 @@ def _linear_relu(n_in: int, n_out: int) -> nn.Sequential:
 
 
 class GainNetwork(nn.Module):
-    """KalmanNet architecture #2: three GRUs (Q, Σ, S) and FC1–FC7, the block table of DESIGN.md.
+    """KalmanNet architecture #2: three GRUs (Q, Σ, S) and FC1–FC7, the block table of docs/design.md.
 
     Works on flat batches ``[N, ·]``. ``forward`` returns the gain ``[N, m, n]`` and the new
     hidden states; it keeps nothing on the module.

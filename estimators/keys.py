@@ -1,4 +1,4 @@
-"""The one schema every estimator reads and writes (see DESIGN.md, "The schema").
+"""The one schema every estimator reads and writes (see docs/design.md, "The schema").
 
 One step of a batch of tracks has batch dims ``[*B]``; a sequence has ``[*B, T]``.
 State is 6-D ``(x, y, vx, vy, ax, ay)``; a measurement point is 4-D ``(x, y, vx, vy)``.

@@ -184,7 +184,7 @@ class EstimationMetrics(Metric):
         # A track's first step has no prediction to test: its prior is its own first point.
         nis_valid = updated.any(-1) & (True if is_init is None else ~is_init[..., 0].bool())
         self._accumulate("nis", nis, nis_valid & nis_ok, (nis_valid & ~nis_ok).sum(), None)
-        counted = nis_valid & nis_ok
+        counted = nis_valid & nis_ok & torch.isfinite(nis)
         self.nis_dof_sum.add_(dof[counted].sum())
         for d, (lo, hi) in self.intervals.items():
             self.nis_inside.add_((counted & (dof == d) & (nis >= lo) & (nis <= hi)).sum())
@@ -198,6 +198,10 @@ class EstimationMetrics(Metric):
             self.trace_log_volume.append(torch.where(volume_valid & positive, log_volume, nan)[step_mask])
 
     def _accumulate(self, name: str, values: Tensor, valid: Tensor, failed: Tensor, interval) -> None:
+        # A covariance with NaN entries factorises "successfully" into NaNs: count it as failed.
+        finite = torch.isfinite(values)
+        failed = failed + (valid & ~finite).sum()
+        valid = valid & finite
         getattr(self, f"{name}_count").add_(valid.sum())
         getattr(self, f"{name}_sum").add_(values[valid].sum())
         getattr(self, f"{name}_failed").add_(failed)
@@ -221,6 +225,7 @@ class EstimationMetrics(Metric):
             mean_sq = ratio(self.squared_error_sum[i], n)
             result[f"mae_{component}"] = mae
             mean = ratio(self.error_sum[i], n)
+            result[f"mean_error_{component}"] = mean  # the bias
             result[f"sigma_{component}"] = max(mean_sq - mean * mean, 0.0) ** 0.5 if n > 0 else nan
         for name in ("nees", "nees_position", "nees_velocity", "nis", "nis_update"):
             result[f"{name}_mean"] = ratio(getattr(self, f"{name}_sum"), getattr(self, f"{name}_count"))

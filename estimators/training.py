@@ -1,6 +1,6 @@
 """Training robustness for learned estimators: finite-loss guard, gradient clipping, truncated BPTT.
 
-KalmanNet's users report NaNs, seed sensitivity and divergence (DESIGN.md, "KalmanNet
+KalmanNet's users report NaNs, seed sensitivity and divergence (docs/design.md, "KalmanNet
 facts"). The causes are a recurrence trained through every step of a long sequence and
 gains that, early in training, can amplify the state without bound. The remedies here:
 

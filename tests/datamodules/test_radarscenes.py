@@ -154,7 +154,7 @@ def test_real_layout_variants_are_accepted(copy_root):
 
 
 def test_design_layout_with_sequences_under_data_is_read_too(smoke_root, tmp_path):
-    """sequences.json at the root and sequences in data/<sequence>/ (DESIGN.md's wording)."""
+    """sequences.json at the root and sequences in data/<sequence>/ (docs/design.md's wording)."""
     root = tmp_path / "flat"
     shutil.copytree(smoke_root / "data", root / "data")
     shutil.move(root / "data" / "sequences.json", root / "sequences.json")
