@@ -11,16 +11,9 @@ Example:
 
 from __future__ import annotations
 
-import os
 import sys
 
-# OpenMP's workers spin after each parallel region by default; between the estimators' many
-# small per-step ops that spinning starves the thread that does the work (a 300-step IMM
-# rollout of one track took 3.4 s with spinning workers, 0.22 s passive, on 2 cores). Set
-# before torch loads OpenMP; a user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from lightning.pytorch.cli import LightningCLI  # noqa: E402
+from lightning.pytorch.cli import LightningCLI
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 USAGE = __doc__.split("\n\n")[1]

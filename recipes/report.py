@@ -1,8 +1,9 @@
-"""The study's report: the paper's tables and figures, the rows it lacked, from metrics.json.
+"""The study's report: the paper's tables beside the study's, the rows it lacked, the calibration
+control, from metrics.json.
 
-Every number in report.md is printed from the (rounded) values in metrics.json, so the two
-always agree. Figures show one scene over time, the windows of K steps laid end to end (each
-window restarts its filter, as in the paper's protocol).
+Every number in report.md's tables is printed from the (rounded) values in metrics.json, so the
+two always agree (stage times come from timings.json). Figures show each drive as one
+continuous track, as the paper does.
 """
 
 from __future__ import annotations
@@ -17,38 +18,42 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
 
-from estimators import keys, rollout  # noqa: E402
+from estimators import keys  # noqa: E402
+from estimators.linalg import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
+from recipes.paper import conclusions_table, headline_conclusions, paper_comparison  # noqa: E402
 
 PAPER_PAIR = ("KalmanNet", "IMM")
 COMPONENTS = keys.STATE_NAMES
+MEASUREMENT = "Measurement"
+SCENE_SPLITS = {"eight": "eight_continuous", "follow": "follow_continuous"}
+HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", "calibration"
+EXTRA = "KalmanNet (centre targets)"
 
 
-@torch.no_grad()
-def scene_traces(estimator, datamodule, split: str) -> dict[str, np.ndarray]:
-    """Per-step arrays of one scene (in time order) for the figures."""
-    if datamodule.manifest is None:
-        datamodule.setup("test")
-    loader = datamodule._loader(split, train=False)
-    parts = {k: [] for k in ("time", "truth", "estimate", "cluster_mean", "log_volume_prior")}
-    metric = EstimationMetrics(keep_traces=True)
-    for batch in loader:
-        out = rollout(estimator, batch).update(batch.select("target", keys.STEP_MASK, strict=False))
-        metric.update(out)
-        real = batch.get(keys.STEP_MASK)
-        mask = batch.get(keys.MEASUREMENT_MASK)
-        points = batch.get(keys.MEASUREMENT_Z)[..., :2]
-        mean = (points * mask[..., None]).sum(-2) / mask.sum(-1, keepdim=True).clamp_min(1)
-        mean = torch.where(mask.any(-1, keepdim=True), mean, torch.nan)
-        prior = out.get(keys.PRIOR_COVARIANCE).double()[..., PV, PV]
-        _, log_prior, ok = mahalanobis(torch.zeros_like(prior[..., 0]), torch.nan_to_num(prior))
-        parts["time"].append(batch.get(("meta", "timestamp"))[real])
-        parts["truth"].append(batch.get(keys.TARGET_STATE)[..., :2][real])
-        parts["estimate"].append(out.get(keys.POSTERIOR_STATE)[..., :2][real])
-        parts["cluster_mean"].append(mean[real])
-        parts["log_volume_prior"].append(torch.where(ok, log_prior, torch.nan)[real])
-    arrays = {k: torch.cat(v).double().numpy() if k != "time" else torch.cat(v).numpy() for k, v in parts.items()}
+def step_arrays(out: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The per-step values a figure needs, of the real steps of one rolled-out batch (outputs
+    beside the batch's measurement, targets and meta)."""
+    real = out.get(keys.STEP_MASK)
+    fused, _, has_points = fused_measurement(out.get(keys.MEASUREMENT_Z).double(), out.get(keys.MEASUREMENT_R).double(),
+                                             out.get(keys.MEASUREMENT_MASK))
+    prior = out.get(keys.PRIOR_COVARIANCE).double()[..., PV, PV]
+    _, log_prior, ok = mahalanobis(torch.zeros_like(prior[..., 0]), torch.nan_to_num(prior))
+    return {
+        "time": out.get(("meta", "timestamp"))[real],
+        "truth": out.get(keys.TARGET_STATE)[..., :2][real].double(),
+        "estimate": out.get(keys.POSTERIOR_STATE)[..., :2][real].double(),
+        "cluster_mean": torch.where(has_points[..., None], fused[..., :2], torch.nan)[real],
+        "log_volume_prior": torch.where(ok & torch.isfinite(prior).all((-1, -2)), log_prior, torch.nan)[real],
+    }
+
+
+def scene_traces(parts: list[dict[str, torch.Tensor]], metric: EstimationMetrics) -> dict[str, np.ndarray]:
+    """One scene's per-step arrays in time order: :func:`step_arrays` of every batch beside the
+    metric's traces (kept in the same order)."""
+    arrays = {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
     order = np.argsort(arrays["time"], kind="stable")
     arrays = {k: v[order] for k, v in arrays.items()}
     arrays["time"] = (arrays["time"] - arrays["time"][0]) * 1e-6
@@ -73,30 +78,90 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def _get(results: dict, name: str, split: str, field: str):
+    return results.get(name, {}).get(split, {}).get(field)
+
+
+HELD_OUT_FIELDS = [("position_rmse", "RMSE pos (m)"), ("mae_x", "MAE x (m)"), ("mae_y", "MAE y (m)"),
+                   ("sigma_x", "σ x (m)"), ("sigma_y", "σ y (m)")]
+ALL_FIELDS = [("position_rmse", "RMSE pos"), ("velocity_rmse", "RMSE vel"), ("acceleration_rmse", "RMSE acc"),
+              ("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"), ("nis_dof_mean", "NIS dof"),
+              ("nis_inside_95", "NIS in 95%"), ("covariance_volume_geomean", "cov. volume")]
+CALIBRATION_FIELDS = [(CALIBRATION, "nees_mean", "NEES, z = truth + noise from R"),
+                      (CALIBRATION, "nees_inside_95", "in 95%"),
+                      (CALIBRATION, "nis_mean", "NIS (cal.)"), (CALIBRATION, "nis_dof_mean", "NIS dof"),
+                      (HELD_OUT, "nees_mean", "NEES, real z"),
+                      (HELD_OUT, "nees_position_mean", "of it: position (2 dof)"),
+                      (HELD_OUT, "nees_velocity_mean", "velocity (2 dof)")]
+
+
 def table_held_out(results: dict) -> str:
-    names = [n for n in results if "validation" in results[n]]
-    names = [n for n in ("KalmanNet",) if n in names] + [n for n in names if n != "KalmanNet"]
-    fields = [("position_rmse", "RMSE pos (m)"), ("mae_x", "MAE x (m)"), ("mae_y", "MAE y (m)"),
-              ("sigma_x", "σ x (m)"), ("sigma_y", "σ y (m)")]
-    rows = [[name, *(_fmt(results[name]["validation"].get(f)) for f, _ in fields)] for name in names]
-    return _table(["estimator", *(label for _, label in fields)], rows)
+    names = [n for n in results if HELD_OUT_CENTROID in results[n]]
+    rows = [[name, *(_fmt(_get(results, name, HELD_OUT_CENTROID, f)) for f, _ in HELD_OUT_FIELDS)] for name in names]
+    return _table(["estimator", *(label for _, label in HELD_OUT_FIELDS)], rows)
 
 
-def table_scene(results: dict, scene: str, names: tuple[str, ...] = PAPER_PAIR) -> str:
-    names = [n for n in names if scene in results.get(n, {})]
+def table_scene(results: dict, split: str, names: tuple[str, ...] = PAPER_PAIR) -> str:
+    names = [n for n in names if split in results.get(n, {})]
     fields = [(f"{q}_rmse", f"RMSE {q}") for q in ("position", "velocity", "acceleration")]
     fields += [(f"mae_{c}", f"MAE {c}") for c in COMPONENTS] + [(f"sigma_{c}", f"σ {c}") for c in COMPONENTS]
-    rows = [[label, *_bold_better([results[n][scene].get(f) for n in names])] for f, label in fields]
+    rows = [[label, *_bold_better([results[n][split].get(f) for n in names])] for f, label in fields]
     return _table(["metric", *names], rows)
 
 
 def table_all(results: dict, splits: list[str]) -> str:
-    fields = [("position_rmse", "RMSE pos"), ("velocity_rmse", "RMSE vel"), ("acceleration_rmse", "RMSE acc"),
-              ("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"),
-              ("nis_inside_95", "NIS in 95%"), ("covariance_volume_geomean", "cov. volume")]
-    rows = [[split, name, *(_fmt(results[name][split].get(f)) for f, _ in fields)]
+    rows = [[split, name, *(_fmt(results[name][split].get(f)) for f, _ in ALL_FIELDS)]
             for split in splits for name in results if split in results[name]]
-    return _table(["split", "estimator", *(label for _, label in fields)], rows)
+    return _table(["split", "estimator", *(label for _, label in ALL_FIELDS)], rows)
+
+
+def measurement_ratios(results: dict, splits: list[str]) -> list[dict]:
+    """Each filter's position RMSE over the measurement row's, per split (< 1: it helps)."""
+    rows = []
+    for split in splits:
+        baseline = _get(results, MEASUREMENT, split, "position_rmse")
+        for name in results:
+            value = _get(results, name, split, "position_rmse")
+            if name == MEASUREMENT or baseline is None or value is None:
+                continue
+            rows.append({"split": split, "estimator": name, "ratio": value / baseline})
+    return rows
+
+
+def table_measurement(results: dict, splits: list[str]) -> str:
+    def verdict(ratio: float) -> str:
+        return "yes" if ratio <= 1.0 else "within 2%" if ratio <= 1.02 else "no"
+
+    rows = [[r["split"], r["estimator"], _fmt(_get(results, r["estimator"], r["split"], "position_rmse")),
+             _fmt(_get(results, MEASUREMENT, r["split"], "position_rmse")), f"{r['ratio']:.3f}", verdict(r["ratio"])]
+            for r in measurement_ratios(results, splits)]
+    return _table(["split", "estimator", "RMSE pos", "measurement's", "ratio", "beats it"], rows)
+
+
+def table_calibration(results: dict) -> str:
+    names = [n for n in results if CALIBRATION in results[n]]
+    rows = [[name, *(_fmt(_get(results, name, split, f)) for split, f, _ in CALIBRATION_FIELDS)] for name in names]
+    return _table(["estimator", *(label for _, _, label in CALIBRATION_FIELDS)], rows)
+
+
+def table_bias(results: dict, splits: list[str]) -> str:
+    fields = [("nees_position_mean", "position NEES (2 dof)"), ("mean_error_x", "mean error x (m)"),
+              ("mean_error_y", "mean error y (m)"), ("sigma_x", "σ x (m)"), ("sigma_y", "σ y (m)")]
+    rows = [[split, *(_fmt(_get(results, MEASUREMENT, split, f)) for f, _ in fields)]
+            for split in splits if split in results.get(MEASUREMENT, {})]
+    return _table(["split", *(label for _, label in fields)], rows)
+
+
+def table_training(trained: dict) -> str:
+    fields = [("targets", "targets"), ("epochs_run", "epochs run"), ("best_epoch", "best epoch"), ("best_validation_loss", "best validation loss"),
+              ("max_epochs", "max epochs"), ("patience", "patience"), ("skipped_steps", "skipped steps")]
+    rows = [[name, *(_fmt(v) if isinstance(v := info.get(f), float) else str(v) for f, _ in fields)]
+            for name, info in trained.items()]
+    return _table(["estimator", *(label for _, label in fields)], rows)
+
+
+# The study's split for each of the paper's: Table I on centroid targets, the drives continuous.
+PAPER_SPLITS = {"validation": HELD_OUT_CENTROID, **SCENE_SPLITS}
 
 
 def _scene_figures(figures: Path, scene: str, traces: dict[str, dict]) -> list[str]:
@@ -115,11 +180,11 @@ def _scene_figures(figures: Path, scene: str, traces: dict[str, dict]) -> list[s
 
     first = traces[pair[0]]
     fig, ax = plt.subplots(figsize=(6, 5))
-    ax.plot(*first["cluster_mean"].T, ".", ms=2, color="0.6", label="cluster mean (input)")
+    ax.plot(*first["cluster_mean"].T, ".", ms=2, color="0.6", label="fused measurement (input)")
     ax.plot(*first["truth"].T, "-", color="k", lw=1.5, label="ground truth")
     for name in pair:
         ax.plot(*traces[name]["estimate"].T, "-", lw=1, label=name)
-    ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{scene}: trajectory")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{scene}: trajectory (one continuous track)")
     ax.axis("equal")
     ax.legend(fontsize=8)
     save(fig, "trajectory")
@@ -129,7 +194,7 @@ def _scene_figures(figures: Path, scene: str, traces: dict[str, dict]) -> list[s
         t = traces[name]["time"]
         top.plot(t, np.sqrt(traces[name]["position_squared_error"]), lw=1, label=name)
         bottom.plot(t, np.sqrt(traces[name]["velocity_squared_error"]), lw=1, label=name)
-    top.set(ylabel="position error (m)", title=f"{scene}: RMSE over time")
+    top.set(ylabel="position error (m)", title=f"{scene}: error over time")
     bottom.set(ylabel="velocity error (m/s)", xlabel="time (s)")
     top.legend(fontsize=8)
     save(fig, "rmse")
@@ -148,27 +213,48 @@ def _scene_figures(figures: Path, scene: str, traces: dict[str, dict]) -> list[s
     for name in pair:
         top.semilogy(traces[name]["time"], traces[name]["nees"], lw=0.8, label=name)
         bottom.semilogy(traces[name]["time"], traces[name]["nis"], lw=0.8, label=name)
-    for ax, label in ((top, "NEES"), (bottom, "NIS")):
+    for ax, label in ((top, "NEES"), (bottom, "NIS per step")):
         ax.axhline(lo, ls=":", color="k", lw=1)
         ax.axhline(hi, ls=":", color="k", lw=1)
         ax.set(ylabel=label)
-    top.set(title=f"{scene}: consistency (dotted: 95% χ² interval, 4 dof)")
+    top.set(title=f"{scene}: consistency (dotted: 95% χ² interval, 4 dof; NIS has 2 + velocity rank)")
     bottom.set(xlabel="time (s)")
     top.legend(fontsize=8)
     save(fig, "nees_nis")
     return written
 
 
-def write_report(out: Path, metrics: dict, traces: dict[str, dict]) -> None:
+def _protocol(metrics: dict) -> list[str]:
+    parameters = metrics["data"].get("parameters", {})
+    return [
+        "Protocol of Mehrfard et al. (2024): K-step windows of a vehicle's radar clusters, up to four points per step",
+        "(the cluster's points, or those of minimum, median and maximum Doppler, and their mean) as sequential updates.",
+        f"Measurement model (`point_covariance = {parameters.get('point_covariance', '?')}`): the b points of a step",
+        "together carry the information of one fused measurement (each gets b·R_fused, so the b updates equal one",
+        "update with the mean point); R_fused holds the sensor noise of the mean, the offset of a detection on the",
+        f"contour of a {parameters.get('extent', '?')} m object (common to the step's points; its correlation in time",
+        "is not modelled), the Doppler fit's covariance and a rotation term of "
+        f"{parameters.get('yaw_rate_std', '?')} rad/s across the line of sight.",
+        "σ is the standard deviation of the signed error. NEES is on position+velocity (4 dof); NIS is per step after",
+        "its updates, the points fused, with 2 + velocity rank degrees of freedom (a single detection's Doppler",
+        "informs the radial velocity only). The oracle is a Kalman filter told the true acceleration, with the same",
+        "measurements and R: its NEES measures R, not the difficulty of the motion. KalmanNet is trained against",
+        "centroid targets (what real data allow); the tuned IMM, tuning only its noise and transition matrix, against",
+        "the true centre (against centroids, which the measurement all but equals, its noise grows without bound).",
+    ]
+
+
+def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_seconds: dict[str, float] | None = None) -> None:
     """``out/report.md``, ``out/metrics.json`` and ``out/figures/*.png``, each written atomically."""
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     results = metrics["results"]
-    splits = [s for s in ("validation", "eight", "follow") if any(s in r for r in results.values())]
+    present = lambda split: any(split in r for r in results.values())  # noqa: E731
+    splits = [s for s in (HELD_OUT, *SCENE_SPLITS.values(), *SCENE_SPLITS) if present(s)]
     images = {}
-    for scene in ("eight", "follow"):
-        scene_traces_ = {name: t[scene] for name, t in traces.items() if scene in t}
-        if scene_traces_:
+    for scene, split in SCENE_SPLITS.items():
+        scene_traces_ = {name: t[split] for name, t in traces.items() if split in t}
+        if any(n in scene_traces_ for n in PAPER_PAIR):
             images[scene] = _scene_figures(figures, scene, scene_traces_)
     data = metrics["data"]
     source = ("synthetic: simulated by kalmanbench in the RadarScenes layout, with exact ground truth"
@@ -177,22 +263,56 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict]) -> None:
         "# kalmanbench study: KalmanNet against classical filters on radar clusters",
         "",
         f"Data: {source}; windows {data['windows']}. Preset `{metrics['preset']}`, seed {metrics['seed']}.",
-        "Protocol of Mehrfard et al. (2024): K-step windows of a vehicle's radar clusters, up to four points",
-        "per step as sequential updates; metrics on position+velocity (NEES, NIS against the 95% χ² interval",
-        "of 4 dof). The CA Kalman filter, the tuned IMM and the oracle are the rows the paper lacked. The",
-        "oracle is a Kalman filter told the true acceleration (the manoeuvre) with the same measurements and R:",
-        "the floor for a model-based filter. It is no floor for a learned one, which can also learn what R",
-        "does not describe (detections lie on the contour, the target is the object's centre).",
+        *_protocol(metrics),
         "",
-        "## Table I: held-out split of the training distribution",
+        "## Against the paper: its Tables I-III beside the study's numbers",
+        "",
+        "Table I is the held-out split against centroid targets (KalmanNet trained against centroids, as real",
+        "RadarScenes allows); Tables II and III are the drives as one continuous track each, as the paper shows them.",
+        "",
+        paper_comparison(results, PAPER_SPLITS),
+        "",
+        "## The paper's headline conclusions: does the study agree?",
+        "",
+        conclusions_table(headline_conclusions(results, PAPER_SPLITS)),
+        "",
+        f"## Table I: held-out windows against centroid targets (`{HELD_OUT_CENTROID}`)",
         "",
         table_held_out(results),
         "",
     ]
-    for number, scene in (("II", "eight"), ("III", "follow")):
-        if scene in splits:
-            lines += [f"## Table {number}: `{scene}` (better of KalmanNet and IMM in bold)", "", table_scene(results, scene), ""]
-    lines += ["## Every estimator: accuracy and consistency", "", table_all(results, splits), ""]
+    for number, (scene, split) in zip(("II", "III"), SCENE_SPLITS.items()):
+        if present(split):
+            lines += [f"## Table {number}: `{split}` (better of KalmanNet and IMM in bold)", "", table_scene(results, split), ""]
+    lines += ["## Every estimator: accuracy and consistency", "",
+              "`validation` is the held-out windows against the true centre; `*_continuous` the drives as one track; "
+              "`eight`/`follow` the same drives in K-step windows that restart the filters.", "",
+              table_all(results, splits), ""]
+    if MEASUREMENT in results:
+        lines += ["## Does every filter beat the measurement it is fed?", "",
+                  "Position RMSE against the measurement row's (the step's fused measurement itself); a ratio below 1 means "
+                  "the filter helps. No filter without a model of the contour offset can remove that bias.", "",
+                  table_measurement(results, splits), ""]
+    if present(CALIBRATION):
+        lines += ["## Calibration control: the same windows, z = truth + noise drawn from the written R", "",
+                  "A filter whose models are right is consistent here (NEES near 4). The excess on the real measurements "
+                  "is then what R does not describe, split into its position and velocity parts (2 dof each).", "",
+                  table_calibration(results), ""]
+    if MEASUREMENT in results:
+        lines += ["## What R does not describe: the measurement's own error", "",
+                  "The measurement row's position NEES would be 2 if R described its error; its mean error is the part of the "
+                  "contour offset that does not average out (the offset is also correlated in time, which no white R can say).",
+                  "", table_bias(results, splits), ""]
+    if EXTRA in results:
+        lines += ["## Extra experiment: KalmanNet trained against the true centre", "",
+                  "Simulated data know the object's centre; real RadarScenes does not. Trained against it, KalmanNet can learn "
+                  "the contour offset that the reproduction's centroid targets contain.", "",
+                  table_all({n: results[n] for n in ("KalmanNet", EXTRA) if n in results}, splits), ""]
+    if metrics["config"].get("trained"):
+        lines += ["## Training (early stopping on the validation loss; the best epoch's weights kept)", "",
+                  table_training(metrics["config"]["trained"]), ""]
+    if stage_seconds:
+        lines += ["## Time of each stage", "", _table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in stage_seconds.items()]), ""]
     for scene, names in images.items():
         lines += [f"## Figures: `{scene}`", ""] + [f"![{n}](figures/{n})" for n in names] + [""]
     lines += [f"Generated {metrics['created']} with torch {metrics['versions']['torch']}; "

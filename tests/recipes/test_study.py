@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from recipes.report import COMPONENTS, _fmt
+from recipes.report import ALL_FIELDS, COMPONENTS, HELD_OUT_FIELDS, _fmt
 from recipes.study import run_study
 
 
@@ -37,9 +37,19 @@ def test_report_has_the_three_tables_and_the_figures(two_runs):
     out, _ = two_runs
     report = (out / "report.md").read_text()
     tables = _tables(report)
-    assert any(h.startswith("Table I:") for h in tables)
-    assert any(h.startswith("Table II:") and "eight" in h for h in tables)
-    assert any(h.startswith("Table III:") and "follow" in h for h in tables)
+    assert any(h.startswith("Table I:") and "validation_centroid" in h for h in tables)
+    assert any(h.startswith("Table II:") and "eight_continuous" in h for h in tables)
+    assert any(h.startswith("Table III:") and "follow_continuous" in h for h in tables)
+    assert any(h.startswith("Calibration control") for h in tables)
+    # The paper's numbers beside the study's, and its conclusions checked one by one.
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    section = report[report.index("### Table II"):report.index("### Table III")]
+    row = next(line for line in section.splitlines() if line.startswith("| RMSE position (m)"))
+    study = {name: _fmt(results[name]["eight_continuous"]["position_rmse"]) for name in ("KalmanNet", "IMM")}
+    assert row == f"| RMSE position (m) | 1.23 | {study['KalmanNet']} | 1.08 | {study['IMM']} |"
+    conclusions = next(rows for h, rows in tables.items() if h.startswith("The paper's headline conclusions"))
+    assert conclusions[0] == ["claim", "paper", "study", "agrees"] and len(conclusions) == 10
+    assert {row[-1] for row in conclusions[1:]} <= {"yes", "no", "–"}
     for scene in ("eight", "follow"):
         for figure in ("trajectory", "rmse", "covariance_volume", "nees_nis"):
             path = out / "figures" / f"{scene}_{figure}.png"
@@ -55,16 +65,15 @@ def test_every_number_in_the_report_is_the_one_in_metrics_json(two_runs):
     for heading, rows in tables.items():
         header, body = rows[0], rows[1:]
         if heading.startswith("Every estimator"):
-            fields = ["position_rmse", "velocity_rmse", "acceleration_rmse", "nees_mean", "nees_inside_95",
-                      "nis_mean", "nis_inside_95", "covariance_volume_geomean"]
+            fields = [f for f, _ in ALL_FIELDS]
             for split, name, *values in body:
                 for field, value in zip(fields, values):
                     assert value == _fmt(results[name][split].get(field)), (split, name, field)
                     checked += 1
         elif heading.startswith("Table I:"):
             for name, *values in body:
-                for field, value in zip(["position_rmse", "mae_x", "mae_y", "sigma_x", "sigma_y"], values):
-                    assert value == _fmt(results[name]["validation"].get(field))
+                for field, value in zip([f for f, _ in HELD_OUT_FIELDS], values):
+                    assert value == _fmt(results[name]["validation_centroid"].get(field))
                     checked += 1
         elif heading.startswith("Table II") or heading.startswith("Table III"):
             scene = re.search(r"`(\w+)`", heading).group(1)
@@ -79,9 +88,27 @@ def test_every_number_in_the_report_is_the_one_in_metrics_json(two_runs):
 
 def test_on_eight_the_physics_orders_the_filters(two_runs):
     out, _ = two_runs
-    eight = {name: r["eight"] for name, r in json.loads((out / "metrics.json").read_text())["results"].items()}
+    eight = {name: r["eight_continuous"] for name, r in json.loads((out / "metrics.json").read_text())["results"].items()}
     assert eight["IMM"]["velocity_rmse"] < eight["CA Kalman filter"]["velocity_rmse"]
     assert eight["Oracle"]["velocity_rmse"] < min(eight["IMM"]["velocity_rmse"], eight["CA Kalman filter"]["velocity_rmse"])
+
+
+def test_calibration_control_puts_correct_filters_near_nees_4(two_runs):
+    out, _ = two_runs
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    for name in ("CA Kalman filter", "IMM", "Oracle"):
+        calibrated = results[name]["calibration"]["nees_mean"]
+        assert 3.2 <= calibrated <= 4.8, (name, calibrated)
+        assert results[name]["validation"]["nees_mean"] > 2 * calibrated  # the real measurements' excess
+        real = results[name]["validation"]
+        assert real["nees_position_mean"] > real["nees_velocity_mean"]  # the contour offset dominates it
+
+
+def test_the_imm_beats_the_measurement_it_is_fed(two_runs):
+    out, _ = two_runs
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    for split in ("validation", "eight_continuous", "follow_continuous", "eight", "follow"):
+        assert results["IMM"][split]["position_rmse"] <= 1.02 * results["Measurement"][split]["position_rmse"], split
 
 
 def test_same_seed_same_metrics(two_runs):
