@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -27,10 +28,12 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("out", help="dataset root to create")
     sim.add_argument("--preset", choices=sorted(PRESETS), default="default")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
     conv = commands.add_parser("convert", help="RadarScenes layout -> Parquet windows of radar clusters")
     conv.add_argument("src", help="RadarScenes root (folder with sequences.json, or its parent)")
     conv.add_argument("dst", help="output folder")
     conv.add_argument("--workers", type=int, default=1)
+    conv.add_argument("--no-progress", action="store_true", help="no progress bar")
     conv.add_argument("--window", type=int, default=100, help="K, steps per window")
     conv.add_argument("--frame", choices=("sequence", "car"), default="sequence")
     conv.add_argument("--tail", choices=("drop", "pad"), default="drop", help="a track's last window shorter than K")
@@ -59,32 +62,36 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str]) -> int:
-    """Run a data subcommand; returns the process exit status."""
+def main(argv: list[str], started: float | None = None) -> int:
+    """Run a data subcommand; returns the process exit status. ``started``: ``time.perf_counter()``
+    when the command began (its wall time then includes the start-up)."""
+    start = time.perf_counter() if started is None else started
     args = _parser().parse_args(argv)
     try:
         if args.command == "simulate":
-            start = time.perf_counter()
-            root = simulate_dataset(args.out, preset=args.preset, seed=args.seed)
-            print(f"simulated {args.preset} (seed {args.seed}) into {root} in {time.perf_counter() - start:.1f} s")
+            root = simulate_dataset(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress)
+            print(f"simulated {args.preset} (seed {args.seed}) into {root} in {time.perf_counter() - start:.1f} s "
+                  "(wall time, start-up included)")
             return 0
         overrides = {k: getattr(args, k) for k in ("range_std", "azimuth_std_boresight", "azimuth_std_edge",
                                                    "doppler_std", "unobserved_velocity_std") if getattr(args, k) is not None}
-        start = time.perf_counter()
         manifest = convert_dataset(
             args.src, args.dst, window=args.window, workers=args.workers, frame=args.frame, tail=args.tail,
             min_tail=args.min_tail, noise=RadarNoise(**overrides) if overrides else None,
             point_covariance=args.point_covariance, inflate_with_residuals=not args.no_residual_inflation,
             yaw_rate_std=args.yaw_rate_std, doppler_spread_std=args.doppler_spread_std, extent=tuple(args.extent), targets=args.targets,
-            sequences=args.sequences, ground_truth_dir=args.ground_truth_dir,
+            sequences=args.sequences, ground_truth_dir=args.ground_truth_dir, progress=not args.no_progress,
         )
         elapsed = time.perf_counter() - start
         points = manifest["points"]
         print(json.dumps({"windows": manifest["windows"], "points": points,
                           "splits": {k: v["windows"] for k, v in manifest["splits"].items()}}, indent=1))
-        print(f"converted {points['read']} points in {elapsed:.1f} s ({points['read'] / max(elapsed, 1e-9):.3g} points/s)")
+        print(f"converted {points['read']} points in {elapsed:.1f} s ({points['read'] / max(elapsed, 1e-9):.3g} points/s; "
+              "wall time, start-up included)")
         return 0
-    except (RadarScenesFormatError, FileExistsError, KeyError, ValueError) as err:
+    except (RadarScenesFormatError, OSError, KeyError, ValueError) as err:  # the user's to fix; see recipes.cli
+        if os.environ.get("KALMANBENCH_DEBUG"):
+            raise
         print(f"kalmanbench data {args.command}: error: {err}", file=sys.stderr)
         return 1
 

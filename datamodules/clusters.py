@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -47,6 +48,8 @@ COLUMNS = {
     "sensor_id": (("meta", "sensor_id"), ()),
 }
 FLOAT_COLUMNS = ("z", "R", "dt", "target_state", "target_range")
+# The recipes' data path: the only one prepare_data may fill with the synthetic default.
+DEFAULT_PATH = "data/clusters"
 
 
 def filesystem(root: str) -> tuple[pafs.FileSystem, str]:
@@ -69,7 +72,11 @@ def read_manifest(root: str) -> dict:
         raise FileNotFoundError(f"{root}: no converted dataset here (missing manifest.json); "
                                 "run `kalmanbench data convert SRC DST` or enable generation")
     with fs.open_input_stream(manifest) as f:
-        return json.loads(f.read().decode())
+        text = f.read().decode(errors="replace")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{manifest}: not valid JSON ({err}); reconvert the dataset") from None
 
 
 def split_files(root: str, split: str) -> list[str]:
@@ -83,14 +90,43 @@ def split_files(root: str, split: str) -> list[str]:
 def check_file_schema(root: str, file: str) -> None:
     """Raise ValueError naming the file and field if a Parquet file does not match the schema."""
     fs, _ = filesystem(root)
-    with fs.open_input_file(file) as f:
-        found = pq.read_schema(f)
+    try:
+        with fs.open_input_file(file) as f:
+            found = pq.read_schema(f)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise ValueError(f"{file}: not a readable Parquet file ({err}); reconvert the dataset") from None
     for name in COLUMNS:
         expected = schema.SCHEMA.field(name).type
         if name not in found.names:
             raise ValueError(f"{file}: field {name!r} missing; expected {expected} (schema version {schema.SCHEMA_VERSION})")
         if found.field(name).type != expected:
             raise ValueError(f"{file}: field {name!r} is {found.field(name).type}, expected {expected}")
+
+
+def check_split_files(root: str, manifest: dict, split: str) -> list[str]:
+    """The split's files, checked against the manifest: the same sequences, each file's schema,
+    and each file's window count. Raises ValueError naming the file and what was expected, so a
+    deleted, foreign or truncated file never silently changes what is trained or evaluated on."""
+    fs, path = filesystem(root)
+    files = split_files(root, split)
+    expected = {f"{name}.parquet" for name in manifest["splits"].get(split, {}).get("sequences", [])}
+    found = {Path(f).name for f in files}
+    if found != expected:
+        missing, extra = sorted(expected - found), sorted(found - expected)
+        raise ValueError(f"{root}/{split}: the files do not match manifest.json"
+                         + (f"; missing {missing}" if missing else "") + (f"; not in the manifest {extra}" if extra else "")
+                         + "; reconvert the dataset (kalmanbench data convert) or restore the files")
+    windows = {s["sequence"]: s["windows"] for s in manifest.get("sequences", []) if s.get("split") == split}
+    window = int(manifest["parameters"]["window"])
+    for file in files:
+        check_file_schema(root, file)
+        with fs.open_input_file(file) as f:
+            rows = pq.read_metadata(f).num_rows
+        want = windows.get(Path(file).stem)
+        if want is not None and rows != want * window:
+            raise ValueError(f"{file}: {rows} rows, but manifest.json says {want} windows of K = {window} "
+                             f"({want * window} rows); reconvert the dataset")
+    return files
 
 
 def _windows_of(table: pa.Table, file: str, window: int) -> dict[str, np.ndarray]:
@@ -126,6 +162,10 @@ class ClusterWindows(IterableDataset):
             windows, so all DDP ranks take the same number of steps (DDP needs that);
             otherwise every window of the split exactly once over all shards.
         dtype: floating dtype of the batches.
+        n_windows: the split's window count (the manifest knows it): gives the dataset a
+            length, the batches this process's DataLoader yields, so progress bars know their
+            total and Lightning's fractional ``limit_*_batches`` work.
+        num_workers: the DataLoader's workers (each batches its own shard), for the length.
 
     Example:
         >>> ds = ClusterWindows("clusters", "validation", window=100, batch_size=8)  # doctest: +SKIP
@@ -135,8 +175,9 @@ class ClusterWindows(IterableDataset):
 
     def __init__(self, root: str, split: str, window: int, batch_size: int, shuffle: bool = False,
                  shuffle_buffer: int = 1024, seed: int = 0, total_windows: int | None = None,
-                 dtype: torch.dtype = torch.float32) -> None:
+                 dtype: torch.dtype = torch.float32, n_windows: int | None = None, num_workers: int = 0) -> None:
         super().__init__()
+        self.n_windows, self.num_workers = n_windows, num_workers
         self.root, self.split, self.window, self.batch_size = root, split, window, batch_size
         self.shuffle, self.shuffle_buffer, self.seed = shuffle, shuffle_buffer, seed
         self.total_windows, self.dtype = total_windows, dtype
@@ -145,6 +186,23 @@ class ClusterWindows(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+
+    def __len__(self) -> int:
+        """Batches yielded in this process over all its DataLoader workers (see ``n_windows``)."""
+        if self.n_windows is None and self.total_windows is None:
+            raise TypeError("ClusterWindows has no length without n_windows (the split's window count)")
+        rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+        workers = max(self.num_workers, 1)
+        n_shards = world * workers
+        batches = 0
+        for worker in range(workers):
+            shard = rank * workers + worker
+            if self.total_windows is not None:
+                windows = self.total_windows // n_shards
+            else:  # round-robin over all shards: shard s takes windows s, s + n, s + 2n, ...
+                windows = max(0, -(-(self.n_windows - shard) // n_shards))
+            batches += -(-windows // self.batch_size)
+        return batches
 
     @staticmethod
     def shard() -> tuple[int, int, int, int]:
@@ -216,7 +274,9 @@ class RadarClusterDataModule(L.LightningDataModule):
     """Radar-cluster windows for fit, validate, test and predict.
 
     ``prepare_data`` simulates (preset ``preset``) and converts the embedded synthetic
-    default when ``path`` holds no dataset yet and ``generate`` is true.
+    default when ``path`` is the default path (:data:`DEFAULT_PATH`, the recipes' own),
+    holds no dataset yet and ``generate`` is true, and says so. Any other path without a
+    dataset is an error naming it: a mistyped path never silently becomes a simulation.
 
     Args:
         path: converted dataset root (local path or URI).
@@ -224,7 +284,8 @@ class RadarClusterDataModule(L.LightningDataModule):
         num_workers: DataLoader worker processes.
         shuffle_buffer: windows held for shuffling the training split.
         seed: data-order seed (and simulation seed when generating).
-        generate: simulate and convert when ``path`` has no dataset (local paths only).
+        generate: simulate and convert the synthetic default at :data:`DEFAULT_PATH` when it
+            has no dataset.
         preset: simulation preset for generation (``smoke``, ``default``, ``paper``).
         raw_path: where generation writes the RadarScenes layout (default ``<path>-raw``).
         convert_workers: processes for the conversion.
@@ -241,7 +302,7 @@ class RadarClusterDataModule(L.LightningDataModule):
 
     def __init__(
         self,
-        path: str = "data/clusters",
+        path: str = "data/clusters",  # DEFAULT_PATH
         batch_size: int = 32,
         num_workers: int = 0,
         shuffle_buffer: int = 1024,
@@ -276,19 +337,22 @@ class RadarClusterDataModule(L.LightningDataModule):
             read_manifest(self.path)
             return
         except FileNotFoundError:
-            if not self.generate:
+            if not (self.generate and Path(self.path) == Path(DEFAULT_PATH)):
+                why = ("generation is disabled (data.generate=false)" if not self.generate else
+                       f"only the default path {DEFAULT_PATH!r} is generated")
                 raise FileNotFoundError(
-                    f"data path {self.path!r} holds no converted dataset (no manifest.json) and generation is "
-                    "disabled; point data.path at a dataset made by `kalmanbench data convert`, or set "
-                    "data.generate=true to simulate one") from None
-            if "://" in self.path:
-                raise FileNotFoundError(f"data path {self.path!r} holds no dataset; generation writes local paths only") from None
+                    f"data path {self.path!r} holds no converted dataset (no manifest.json); {why}. Point data.path "
+                    "at a dataset made by `kalmanbench data convert SRC DST`, or make one with `kalmanbench data "
+                    "simulate RAW` first") from None
         from datamodules.convert import convert_dataset
         from datamodules.simulate import simulate_dataset
 
         raw = Path(self.raw_path)
-        if not (raw / "sequences.json").is_file():
+        if not ((raw / "sequences.json").is_file() or (raw / "data" / "sequences.json").is_file()):
+            print(f"kalmanbench: no dataset at {self.path}: simulating the synthetic '{self.preset}' corpus "
+                  f"(seed {self.seed}) into {raw}", file=sys.stderr, flush=True)
             simulate_dataset(raw, preset=self.preset, seed=self.seed)
+        print(f"kalmanbench: converting {raw} into {self.path}", file=sys.stderr, flush=True)
         convert_dataset(raw, self.path, workers=self.convert_workers)
 
     def setup(self, stage: str | None = None) -> None:
@@ -300,11 +364,10 @@ class RadarClusterDataModule(L.LightningDataModule):
         needed = {"fit": [self.train_split, self.val_split], "validate": [self.val_split], "test": self.test_splits,
                   "predict": [self.predict_split]}.get(stage, [self.train_split, self.val_split, *self.test_splits])
         for split in needed:
-            files = split_files(self.path, split)
-            if not files:
-                raise FileNotFoundError(f"{self.path}/{split}: split {split!r} has no Parquet files; "
+            if split not in self.manifest.get("splits", {}):
+                raise FileNotFoundError(f"{self.path}/{split}: split {split!r} is not in this dataset; "
                                         f"the dataset has {sorted(self.manifest.get('splits', {}))}")
-            check_file_schema(self.path, files[0])
+            check_split_files(self.path, self.manifest, split)
 
     @property
     def measurement_dim(self) -> int:
@@ -322,7 +385,8 @@ class RadarClusterDataModule(L.LightningDataModule):
     def _loader(self, split: str, train: bool) -> DataLoader:
         total = self.manifest["splits"][split]["windows"] if train else None
         dataset = ClusterWindows(self.path, split, self.window, self.batch_size, shuffle=train,
-                                 shuffle_buffer=self.shuffle_buffer, seed=self.seed, total_windows=total, dtype=self.dtype)
+                                 shuffle_buffer=self.shuffle_buffer, seed=self.seed, total_windows=total, dtype=self.dtype,
+                                 n_windows=self.manifest["splits"][split]["windows"], num_workers=self.num_workers)
         return DataLoader(dataset, batch_size=None, collate_fn=_already_batched, num_workers=self.num_workers,
                           pin_memory=self.pin_memory and torch.cuda.is_available(),
                           persistent_workers=False)

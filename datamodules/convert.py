@@ -447,7 +447,7 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
                     inflate_with_residuals: bool = True, yaw_rate_std: float = ConvertOptions.yaw_rate_std,
                     doppler_spread_std: float = ConvertOptions.doppler_spread_std,
                     extent: tuple[float, float] = ConvertOptions.extent, targets: str = "ground_truth", sequences=None,
-                    ground_truth_dir=None) -> dict:
+                    ground_truth_dir=None, progress: bool = False) -> dict:
     """Convert a RadarScenes-layout dataset to Parquet windows; returns the manifest.
 
     Resumable: finished sequence files are skipped (their counts are read back), so an
@@ -473,6 +473,7 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
             spread (see :class:`ConvertOptions`); 0 uses the sensor's Doppler noise alone.
         targets: ``ground_truth`` or ``centroid`` targets on train and validation.
         sequences: restrict to these sequence names (default all).
+        progress: show a progress bar over the sequences.
 
     Example:
         >>> manifest = convert_dataset("RadarScenes", "clusters", workers=2)  # doctest: +SKIP
@@ -498,12 +499,17 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
     if missing:
         raise KeyError(f"{dataset.root / layout.SEQUENCES_JSON}: no sequences {sorted(missing)}")
     gt_dir = str(dataset.ground_truth_dir) if dataset.ground_truth_dir else None
+    from tqdm.auto import tqdm
+
+    def bar(items):
+        return tqdm(items, total=len(names), desc="converting", unit="sequence", disable=not progress)
+
     jobs = [(str(dataset.root), gt_dir, str(dst), n, all_names.index(n), options) for n in names]
     if workers > 1 and len(jobs) > 1:
         with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-            results = list(pool.imap_unordered(_convert_one, jobs, chunksize=1))
+            results = list(bar(pool.imap_unordered(_convert_one, jobs, chunksize=1)))
     else:
-        results = [_convert_one(job) for job in jobs]
+        results = [_convert_one(job) for job in bar(jobs)]
     results.sort(key=lambda s: s["sequence_index"])
     manifest = _manifest(dataset, options, noise_source, results)
     tmp = dst / f".manifest.json.tmp-{os.getpid()}"

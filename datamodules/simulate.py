@@ -367,7 +367,8 @@ def sequence_plan(preset: Preset) -> list[tuple[str, str, str, float]]:
     return plan
 
 
-def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: RadarModel = RadarModel()) -> Path:
+def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: RadarModel = RadarModel(),
+                     progress: bool = False) -> Path:
     """Write a simulated RadarScenes-layout dataset to ``out_dir`` and return it.
 
     If ``out_dir`` already holds a finished simulation with the same preset and seed it
@@ -404,7 +405,9 @@ def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: Rad
     truth.mkdir(parents=True)
     plan = sequence_plan(config)
     entries, counts = {}, {}
-    for index, (name, category, kind, duration) in enumerate(plan):
+    from tqdm.auto import tqdm
+
+    for index, (name, category, kind, duration) in enumerate(tqdm(plan, desc="simulating", unit="sequence", disable=not progress)):
         t_base = TIMESTAMP_BASE_US + index * 10_000_000_000
         radar, odometry, scenes, gt = simulate_sequence(name, kind, [seed, index], config, duration, t_base, model)
         _write_sequence(data / name, radar, odometry, scenes, category)

@@ -191,6 +191,8 @@ class Estimator(TensorDictModuleBase):
     def _recompute_unfactorable(self, inputs: tuple, state: dict, outputs: dict) -> dict:
         """Redo, in float64, the step of the tracks whose posterior is not factorable."""
         batch = outputs[keys.POSTERIOR_COVARIANCE].shape[:-2]
+        if batch.numel() == 0:  # no tracks: nothing to repair
+            return outputs
         bad = torch.zeros(batch, dtype=torch.bool, device=inputs[0].device)
         for key in self.factorable_keys:
             bad = bad | ~linalg.is_positive_definite(outputs[key]).reshape(*batch, -1).all(-1)

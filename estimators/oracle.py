@@ -10,6 +10,7 @@ errors are those the measurements themselves impose. It needs ground-truth accel
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 from torchrl.data import Unbounded
 
@@ -49,11 +50,13 @@ class OracleFilter(KalmanFilter):
 
     @staticmethod
     def _true_acceleration(state: dict) -> Tensor:
-        known = state[keys.TARGET_MASK][..., keys.ACCELERATION]
-        if not bool(known.all()):
+        target_mask = state[keys.TARGET_MASK]
+        known = target_mask[..., keys.ACCELERATION].all(-1)
+        padded = ~target_mask.any(-1)  # a padded step knows nothing, and is a pure prediction nobody scores
+        if not bool((known | padded).all()):
             raise ValueError(f"key {keys.TARGET_MASK!r}: the oracle needs the true acceleration at every step "
                              "(simulated ground truth); some steps do not have it")
-        return state[keys.TARGET_STATE][..., keys.ACCELERATION]
+        return torch.where(known[..., None], state[keys.TARGET_STATE][..., keys.ACCELERATION], 0.0)
 
     def state_spec(self, batch_shape, dtype, device):
         return {ORACLE_ACCELERATION: Unbounded(shape=(*batch_shape, 2), dtype=dtype, device=device)}

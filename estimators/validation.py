@@ -14,6 +14,10 @@ from tensordict import TensorDictBase
 from estimators import keys
 
 
+# The dtypes the estimators compute in (half precision cannot hold a covariance's condition).
+SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
 def _fail(key, message: str):
     raise ValueError(f"key {key!r}: {message}")
 
@@ -23,7 +27,8 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = ()) -> None:
 
     Checks presence, shapes and dtypes of the step keys; finite ``z`` at real points; a
     symmetric positive definite ``R`` at real points; ``dt > 0`` and finite on steps that
-    do not start a track; at least one real point on steps that do; and, where any track
+    continue a track with a point (``>= 0`` on steps without one: padding, a pure
+    prediction); at least one real point on steps that do; and, where any track
     continues, the estimator's recurrent ``state_keys`` from the previous step.
     """
     for key in keys.STEP_INPUT_KEYS:
@@ -34,8 +39,9 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = ()) -> None:
     if z.ndim < 2 or z.shape[-1] != keys.MEASUREMENT_DIM:
         _fail(keys.MEASUREMENT_Z, f"shape {tuple(z.shape)}, expected [*B, P, {keys.MEASUREMENT_DIM}]")
     batch, n_points = z.shape[:-2], z.shape[-2]
-    if not z.is_floating_point():
-        _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected a floating dtype")
+    if z.dtype not in SUPPORTED_DTYPES:
+        _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected one of {[str(d) for d in SUPPORTED_DTYPES]}: the filters "
+              "factorise covariances, which half precision cannot hold; cast the inputs (e.g. td.float())")
     expected = {
         keys.MEASUREMENT_R: ((*batch, n_points, 4, 4), z.dtype),
         keys.MEASUREMENT_MASK: ((*batch, n_points), torch.bool),
@@ -61,9 +67,12 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = ()) -> None:
     starts = is_init[..., 0]
     continues = ~starts
     if continues.any():
-        dt_c = dt[continues]
-        if not (torch.isfinite(dt_c) & (dt_c > 0)).all():
-            _fail(keys.DT, f"must be > 0 and finite on steps that continue a track, got min {dt_c.min().item()}")
+        # A step without points is a pure prediction: dt = 0 there (a padded step) is harmless.
+        updates = continues & mask.any(-1)
+        dt_u, dt_c = dt[updates], dt[continues]
+        if not (torch.isfinite(dt_c).all() and (dt_c >= 0).all() and (dt_u > 0).all()):
+            _fail(keys.DT, "must be finite, > 0 on steps that continue a track with a point and >= 0 on steps without "
+                  f"points, got min {dt_c.min().item()}")
         for key in state_keys:
             if td.get(key, None) is None:
                 _fail(key, "missing: a track continues (is_init false) but the estimator's state from "

@@ -1,23 +1,9 @@
 """``kalmanbench predict`` output: the estimates as Parquet, one row per window-step.
 
-Schema (``predictions-rank<r>.parquet`` under ``output_dir``; one file per process):
-
-| column | type | meaning |
-| --- | --- | --- |
-| window_id | int64 | the input window (joins with the cluster dataset's window_id) |
-| step | int32 | step within the window |
-| timestamp | int64 | µs, the scan's timestamp |
-| step_mask | bool | false at a padded step |
-| prior_state | fixed_size_list<float32, 6> | x⁻ (x, y, vx, vy, ax, ay) |
-| prior_covariance | fixed_size_list<float32, 36> | P⁻ row-major |
-| posterior_state | fixed_size_list<float32, 6> | x⁺ |
-| posterior_covariance | fixed_size_list<float32, 36> | P⁺ row-major (NaN where unknown) |
-| covariance_known | fixed_size_list<bool, 36> | which entries of P⁺ the estimator knows |
-| innovation_mask | fixed_size_list<bool, P> | which of the step's points updated the state |
-| mode_probabilities | fixed_size_list<float32, r> | IMM only: μ after the step |
-
-Files are written under a temporary name and renamed when the epoch ends, so a file
-that exists is complete.
+``predictions-rank<r>.parquet`` under ``output_dir``, one file per process; the columns, the
+provenance in the file's metadata and how to join it with the dataset are in
+``datamodules/PREDICTIONS_SCHEMA.md``. Files are written under a temporary name and renamed
+when the epoch ends, so a file that exists is complete.
 """
 
 from __future__ import annotations
@@ -25,12 +11,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import json
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from estimators import keys
+
+IDENTITY = ("split", "sequence", "track_id")  # looked up in the dataset by window_id
 
 COLUMNS = {
     "prior_state": keys.PRIOR_STATE,
@@ -69,6 +59,33 @@ def predictions_table(out) -> pa.Table:
     return pa.table(data)
 
 
+def window_identity(datamodule) -> dict[str, np.ndarray]:
+    """``window_id`` (sorted) -> split, sequence and track_id of every window of the predict split."""
+    from datamodules.clusters import split_files
+
+    tables = [pq.read_table(f, columns=["window_id", "step", *IDENTITY], filters=[("step", "=", 0)])
+              for f in split_files(datamodule.path, datamodule.predict_split)]
+    table = pa.concat_tables(tables).sort_by("window_id")
+    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in ("window_id", *IDENTITY)}
+
+
+def provenance(trainer, task) -> dict:
+    """What made these estimates: the estimator (class and configuration), the checkpoint, the data."""
+    from recipes.study import manifest_hash
+
+    datamodule = trainer.datamodule
+    estimator = task.estimator
+    return {
+        "estimator_class": f"{type(estimator).__module__}.{type(estimator).__qualname__}",
+        "estimator": repr(estimator),
+        "task": {k: v for k, v in dict(task.hparams).items() if isinstance(v, (str, int, float, bool, list, type(None)))},
+        "checkpoint": str(trainer.ckpt_path) if trainer.ckpt_path else None,
+        "data_path": str(datamodule.path),
+        "split": datamodule.predict_split,
+        "manifest_sha256": manifest_hash(datamodule.manifest),
+    }
+
+
 class ParquetPredictionWriter(BasePredictionWriter):
     """Write ``predict`` outputs to ``output_dir/predictions-rank<r>.parquet``, streaming.
 
@@ -91,10 +108,23 @@ class ParquetPredictionWriter(BasePredictionWriter):
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
         table = predictions_table(prediction)
         if self._writer is None:
+            self._identity = window_identity(trainer.datamodule)
+            table = self._with_identity(table)
             self.output_dir.mkdir(parents=True, exist_ok=True)
             self._tmp = self.output_dir / f".{self._final(trainer).name}.tmp-{os.getpid()}"
-            self._writer = pq.ParquetWriter(self._tmp, table.schema)
+            schema = table.schema.with_metadata({b"kalmanbench.provenance": json.dumps(provenance(trainer, pl_module)).encode()})
+            self._writer = pq.ParquetWriter(self._tmp, schema)
+        else:
+            table = self._with_identity(table)
         self._writer.write_table(table)
+
+    def _with_identity(self, table: pa.Table) -> pa.Table:
+        """The window's split, sequence and track_id beside window_id and step (first columns)."""
+        ids = table.column("window_id").to_numpy()
+        index = np.searchsorted(self._identity["window_id"], ids)
+        for position, name in enumerate(IDENTITY):
+            table = table.add_column(position, name, pa.array(self._identity[name][index], type=pa.string()))
+        return table
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
         if self._writer is not None:

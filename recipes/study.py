@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import platform
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -166,9 +165,12 @@ def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, cl
 
     if data is None:
         raw = out / "raw"
-        if not (raw / "data" / "sequences.json").is_file() and not (raw / "sequences.json").is_file():
-            _say(f"simulating the '{preset.simulation}' corpus (seed {seed}) into {raw}")
+        _say(f"simulating the '{preset.simulation}' corpus (seed {seed}) into {raw} (kept if it is there already)")
+        try:  # reuses a finished simulation of the same preset and seed, refuses any other
             clock("simulate", lambda: simulate_dataset(raw, preset=preset.simulation, seed=seed))
+        except FileExistsError as err:
+            raise FileExistsError(f"{err}; this study asks for preset {preset.simulation!r}, seed {seed}: "
+                                  "use another --out, or that preset and seed") from None
     else:
         raw = Path(data)
     converted = {}
@@ -356,9 +358,7 @@ def main(argv: list[str]) -> int:
                         help="the dtype every estimator computes in")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    try:
-        run_study(args.preset, args.out, args.seed, args.data, progress=not args.no_progress, precision=args.precision)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"kalmanbench study: error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    from recipes.cli import run_reporting_user_errors
+
+    return run_reporting_user_errors("study", lambda: run_study(args.preset, args.out, args.seed, args.data,
+                                                                progress=not args.no_progress, precision=args.precision))

@@ -25,6 +25,17 @@ from estimators.rollout import rollout
 TARGET_KEYS = ("target", keys.STEP_MASK, "measurement", keys.IS_INIT)
 
 
+def results_table(results: dict[str, dict[str, float]]) -> str:
+    """One text table of metrics by split: a row per metric, a column per split."""
+    splits = list(results)
+    names = list(dict.fromkeys(name for result in results.values() for name in result))
+    width = max(map(len, names), default=6)
+    lines = [f"{'metric':<{width}}  " + "  ".join(f"{split:>12}" for split in splits)]
+    lines += [f"{name:<{width}}  " + "  ".join(f"{results[split].get(name, float('nan')):>12.4g}" for split in splits)
+              for name in names]
+    return "\n".join(lines)
+
+
 class EstimatorTask(L.LightningModule):
     """Train and evaluate an :class:`~estimators.base.Estimator` on ``[B, K]`` window batches.
 
@@ -80,7 +91,7 @@ class EstimatorTask(L.LightningModule):
     def setup(self, stage: str) -> None:
         if stage == "fit" and not self.learnable_parameters():
             name = type(self.estimator).__name__
-            raise RuntimeError(
+            raise ValueError(
                 f"{name} has nothing to learn, so `fit` would do nothing. Mark its noise learnable "
                 "(motion models' `learnable: true`; for the IMM also `learnable_transition: true`) to tune "
                 "it by gradient descent, or run `kalmanbench validate|test` instead.")
@@ -154,6 +165,7 @@ class EstimatorTask(L.LightningModule):
             self.test_results[name] = result
             for key, value in result.items():
                 self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+        self.print(results_table(self.test_results))
 
     def predict_step(self, batch: TensorDictBase, batch_idx: int, dataloader_idx: int = 0) -> TensorDictBase:
         out = rollout(self.estimator, batch)

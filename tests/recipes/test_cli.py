@@ -87,6 +87,15 @@ def test_missing_dataset_without_generation(in_tmp, capsys):
     assert "nothing-here" in err and "generate" in err
 
 
+def test_a_path_without_a_dataset_is_an_error_not_a_simulation(in_tmp, capsys):
+    (in_tmp / "emptydir").mkdir()
+    code = _run("test", "--config", str(CONFIGS / "kf.yaml"), "--data.path=emptydir")
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "'emptydir' holds no converted dataset" in err and "kalmanbench data convert" in err
+    assert not any((in_tmp / "emptydir").iterdir()) and not (in_tmp / "emptydir-raw").exists()  # nothing written
+
+
 def test_fit_refuses_an_estimator_with_nothing_to_learn(smoke_clusters, in_tmp, capsys):
     path, _ = smoke_clusters
     assert _run("fit", "--config", str(CONFIGS / "kf.yaml"), f"--data.path={path}", "--trainer.fast_dev_run=true") == 1
@@ -116,3 +125,48 @@ def test_schema_mismatch_is_named(smoke_clusters, tmp_path, in_tmp, capsys):
     assert _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={broken}") == 1
     err = capsys.readouterr().err
     assert "'z'" in err and "validation" in err
+
+
+def test_one_run_logs_to_one_folder_and_prints_one_table(smoke_clusters, in_tmp, capsys):
+    path, _ = smoke_clusters
+    for _ in range(2):
+        assert _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={path}") == 0
+    for version in ("version_0", "version_1"):
+        folder = in_tmp / "runs" / "imm" / version
+        assert (folder / "metrics.csv").is_file() and list(folder.glob("events.out.tfevents.*")), version
+    assert not (in_tmp / "runs" / "imm" / "version_2").exists()
+    out = capsys.readouterr().out
+    assert out.count("position_rmse") == 2  # one table a run, the splits as columns
+    assert "validation" in out.splitlines()[[i for i, l in enumerate(out.splitlines()) if l.startswith("metric")][0]]
+
+
+def test_predictions_carry_their_identity_and_provenance_and_join_the_dataset(smoke_clusters, in_tmp):
+    import json
+
+    from datamodules.schema import read_split
+
+    path, manifest = smoke_clusters
+    assert _run("predict", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={path}") == 0
+    file = next((in_tmp / "runs").glob("**/predictions-rank0.parquet"))
+    table = pq.read_table(file)
+    assert table.column_names[:6] == ["split", "sequence", "track_id", "window_id", "step", "timestamp"]
+    meta = json.loads(table.schema.metadata[b"kalmanbench.provenance"])
+    assert meta["estimator_class"] == "estimators.imm.IMM" and "ConstantTurn" in meta["estimator"]
+    assert meta["split"] == "validation" and len(meta["manifest_sha256"]) == 64
+    dataset = read_split(path, "validation", columns=["window_id", "step", "timestamp", "sequence", "track_id"])
+    joined = table.select(["window_id", "step", "timestamp", "sequence", "track_id"]).join(
+        dataset.rename_columns(["window_id", "step", "ts", "seq", "track"]), keys=["window_id", "step"])
+    assert joined.num_rows == table.num_rows == dataset.num_rows
+    for mine, theirs in (("timestamp", "ts"), ("sequence", "seq"), ("track_id", "track")):
+        assert joined.column(mine).to_pylist() == joined.column(theirs).to_pylist()
+
+
+def test_the_command_line_runs_without_lightnings_args_warning(smoke_clusters, in_tmp):
+    import subprocess
+    import sys
+
+    path, _ = smoke_clusters
+    done = subprocess.run([sys.executable, "-m", "recipes.cli", "test", "--config", str(CONFIGS / "kf.yaml"),
+                           f"--data.path={path}", *QUIET], capture_output=True, text=True, cwd=in_tmp)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "args parameter" not in done.stderr and "position_rmse" in done.stdout
