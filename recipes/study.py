@@ -174,12 +174,14 @@ def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, cl
     else:
         raw = Path(data)
     converted = {}
-    for targets in ("centroid", "ground_truth"):
+    # A real source has no ground truth: its one conversion serves as both.
+    for targets in ("centroid", "ground_truth") if data is None else ("centroid",):
         path = out / ("clusters" if targets == "ground_truth" else "clusters_centroid")
         _say(f"converting {raw} to radar-cluster windows (K = {preset.window}, {targets} targets) in {path}")
         clock(f"convert ({targets})", lambda: convert_dataset(raw, path, window=preset.window, targets=targets,
                                                                workers=min(2, os.cpu_count() or 1)))
         converted[targets] = path
+    converted.setdefault("ground_truth", converted["centroid"])
     return converted
 
 

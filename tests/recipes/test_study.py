@@ -117,3 +117,18 @@ def test_same_seed_same_metrics(two_runs):
         run.pop("created")
     assert first == second
     assert first["data"]["manifest_sha256"] and first["versions"]["torch"] and first["seed"] == 0
+
+
+@pytest.mark.filterwarnings("ignore:.*no simulation.json")
+def test_a_source_without_ground_truth_runs_the_rows_it_can(smoke_root, tmp_path):
+    import shutil
+
+    real = tmp_path / "real"
+    shutil.copytree(smoke_root / "data", real / "data")  # the RadarScenes layout alone, as a real copy
+    metrics = run_study("smoke", tmp_path / "out", seed=0, data=str(real), progress=False)
+    results = metrics["results"]
+    assert "Oracle" not in results and "IMM (tuned)" not in results and "KalmanNet (centre targets)" not in results
+    assert all("calibration" not in r and "validation" not in r for r in results.values())
+    assert results["KalmanNet"]["validation_centroid"]["position_rmse"] > 0
+    assert not (tmp_path / "out" / "clusters").exists()  # one conversion, not two
+    assert "Table I" in (tmp_path / "out" / "report.md").read_text()
