@@ -102,18 +102,52 @@ class Estimator(TensorDictModuleBase):
     def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> dict | None:
         if type(self).differentiable_sequence is Estimator.differentiable_sequence:
             return None
+        inputs, carry = self._flat_sequence(sequence, state)
+        outputs = self.differentiable_sequence(*inputs, carry)
+        if outputs is None:
+            return None
+        batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
+        return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
+
+    def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
+        """Validate a whole ``[*B, T]`` sequence once; its step inputs flat ``[N, T, ...]`` and
+        the carried state flat ``[N, ...]``."""
         if self.validate:
             check_step_inputs(sequence)
             if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         flat = lambda t: t.reshape(-1, steps, *t.shape[len(batch) + 1:])  # noqa: E731
+        inputs = [flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS]
+        inputs[-1] = inputs[-1][..., 0]  # is_init [N, T]
         carry = {} if state is None else {k: state.get(k).reshape(-1, *state.get(k).shape[len(batch):]) for k in self.state_keys}
-        outputs = self.differentiable_sequence(*(flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS[:4]),
-                                               flat(sequence.get(keys.IS_INIT))[..., 0], carry)
-        if outputs is None:
+        return inputs, carry
+
+    def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
+        """The no-gradient sequence on the fused kernel's step, in plain tensors: time-major input
+        copies made once, no tensordict per step, outputs stacked once; the estimator's own
+        :meth:`native_step` decides whether it applies. None where it does not."""
+        if not self.native or type(self).native_step is Estimator.native_step or self.extra_in_keys:
             return None
-        return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
+        (z, R, mask, dt, is_init), carry = self._flat_sequence(sequence, state)
+        steps = z.shape[1]
+        time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
+        keep = [k for k in wanted if k != keys.POSTERIOR_COVARIANCE_KNOWN]  # all known: a broadcast view below
+        per_step: dict = {k: [] for k in keep}
+        for t in range(steps):
+            out = self.native_step(tuple(x[t] for x in time_major), carry)
+            if out is None:
+                if t:  # applicability does not change along a sequence
+                    raise RuntimeError(f"{type(self).__name__}: the native step stopped applying at step {t}")
+                return None
+            carry = {k: out[k] for k in self.state_keys}
+            for k in keep:
+                per_step[k].append(out[k])
+        batch = sequence.batch_size
+        stacked = {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in per_step.items()}
+        if keys.POSTERIOR_COVARIANCE_KNOWN in wanted:
+            stacked[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool, device=z.device).expand(*batch, 6, 6)
+        return stacked
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
         """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does
@@ -143,8 +177,10 @@ class Estimator(TensorDictModuleBase):
         wanted = self.out_keys if out_keys is None else list(out_keys)
         if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
             fast = self._differentiable_sequence(sequence, state)
-            if fast is not None:
-                return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
+        else:
+            fast = self._native_sequence(sequence, state, wanted)
+        if fast is not None:
+            return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
         outputs, carried = [], state
         for t in range(sequence.batch_size[-1]):
             step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)

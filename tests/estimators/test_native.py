@@ -334,3 +334,23 @@ def test_kalmannet_training_kernel_detects_weights_changed_before_backward():
         knet.gain_network.fc2[0].weight.add_(1.0)  # e.g. an optimiser step between forward and backward
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):
         out[keys.POSTERIOR_STATE].sum().backward()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=str)
+@pytest.mark.parametrize("make", [KalmanFilter, IMM], ids=["KF", "IMM"])
+def test_sequence_path_equals_the_step_by_step_rollout(make, dtype):
+    # rollout without gradients runs the kernel's step over time-major plain tensors; the
+    # generic loop builds a tensordict per step: the same kernel, so the same bits.
+    seq = random_sequence(batch=6, steps=15, n_points=3, dtype=dtype, seed=2).reshape(2, 3, 15)
+    fast, reference = make().to(dtype), make().to(dtype)
+    calls = []
+    real = reference._native_sequence
+    fast._native_sequence = lambda *a: calls.append(1) or real.__func__(fast, *a)
+    reference._native_sequence = lambda *a: None
+    with torch.no_grad():
+        first = fast.run_sequence(seq[..., :7])
+        outputs = [torch.cat([first, fast.run_sequence(seq[..., 7:], state=first[..., -1])], -1), rollout(reference, seq)]
+    assert calls == [1, 1]
+    assert set(outputs[0].keys(True, True)) == set(outputs[1].keys(True, True))
+    for key in outputs[1].keys(True, True):
+        assert torch.equal(outputs[0][key], outputs[1][key]), key
