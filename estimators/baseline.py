@@ -41,7 +41,10 @@ class MeasurementBaseline(Estimator):
 
     def step(self, z, R, mask, dt, is_init, state):
         batch = z.shape[:-2]
-        fused_z, fused_R, any_point = fused_measurement(z, R, mask)
+        # In float64: inverting each point's R (condition up to ~1e6 in the velocity block) in
+        # float32 moved the measurement row's NEES by a fifth between float32 and float64 runs.
+        fused_z, fused_R, any_point = (t.to(z.dtype) if t.is_floating_point() else t
+                                       for t in fused_measurement(z.double(), R.double(), mask))
         state_now = torch.cat([fused_z, torch.full((*batch, 2), math.nan, dtype=z.dtype, device=z.device)], -1)
         covariance_now = torch.full((*batch, 6, 6), math.nan, dtype=z.dtype, device=z.device)
         covariance_now[..., :4, :4] = fused_R
