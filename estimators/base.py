@@ -132,8 +132,7 @@ class Estimator(TensorDictModuleBase):
         (z, R, mask, dt, is_init), carry = self._flat_sequence(sequence, state)
         steps = z.shape[1]
         time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
-        keep = [k for k in wanted if k != keys.POSTERIOR_COVARIANCE_KNOWN]  # all known: a broadcast view below
-        per_step: dict = {k: [] for k in keep}
+        per_step: dict = {k: [] for k in wanted}
         for t in range(steps):
             out = self.native_step(tuple(x[t] for x in time_major), carry)
             if out is None:
@@ -141,13 +140,10 @@ class Estimator(TensorDictModuleBase):
                     raise RuntimeError(f"{type(self).__name__}: the native step stopped applying at step {t}")
                 return None
             carry = {k: out[k] for k in self.state_keys}
-            for k in keep:
+            for k in wanted:
                 per_step[k].append(out[k])
         batch = sequence.batch_size
-        stacked = {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in per_step.items()}
-        if keys.POSTERIOR_COVARIANCE_KNOWN in wanted:
-            stacked[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool, device=z.device).expand(*batch, 6, 6)
-        return stacked
+        return {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in per_step.items()}
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
         """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does
