@@ -142,6 +142,20 @@ def _windows_of(table: pa.Table, file: str, window: int) -> dict[str, np.ndarray
     return out
 
 
+def as_tensordict(columns: dict[str, np.ndarray], batch_size: tuple[int, int], dtype: torch.dtype) -> TensorDict:
+    """``[B, T]`` numpy arrays by Parquet column -> the schema's TensorDict (floats in ``dtype``,
+    small integers widened to int64)."""
+    fields = {}
+    for name, (key, shape) in COLUMNS.items():
+        tensor = torch.from_numpy(np.ascontiguousarray(columns[name].reshape(tuple(batch_size) + shape)))
+        if name in FLOAT_COLUMNS:
+            tensor = tensor.to(dtype)
+        elif tensor.dtype in (torch.int8, torch.int16, torch.int32):
+            tensor = tensor.to(torch.int64)
+        fields[key] = tensor
+    return TensorDict(fields, batch_size=list(batch_size))
+
+
 def _already_batched(batch: TensorDict) -> TensorDict:
     """DataLoader collate for datasets that yield whole batches (the default would unpack them)."""
     return batch
@@ -261,13 +275,8 @@ class ClusterWindows(IterableDataset):
 
     def collate(self, items: Sequence[tuple[dict, int]]) -> TensorDict:
         """Stack windows into a ``[B, K]`` TensorDict with the schema's keys."""
-        batch = len(items)
-        fields = {}
-        for name, (key, shape) in COLUMNS.items():
-            stacked = np.stack([arrays[name][index] for arrays, index in items]).reshape((batch, self.window) + shape)
-            tensor = torch.from_numpy(np.ascontiguousarray(stacked))
-            fields[key] = tensor.to(self.dtype) if name in FLOAT_COLUMNS else tensor.to(torch.int64) if tensor.dtype in (torch.int8, torch.int16, torch.int32) else tensor
-        return TensorDict(fields, batch_size=[batch, self.window])
+        columns = {name: np.stack([arrays[name][index] for arrays, index in items]) for name in COLUMNS}
+        return as_tensordict(columns, (len(items), self.window), self.dtype)
 
 
 class RadarClusterDataModule(L.LightningDataModule):
@@ -438,24 +447,17 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     lengths = np.bincount(index, minlength=len(names))
     position = np.arange(len(index)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     n, steps = len(names), int(lengths.max())
-    fields = {}
-    for name, (key, shape) in COLUMNS.items():
+    columns = {}
+    for name in COLUMNS:
         value = arrays[name]
-        fill = np.eye(4) if name == "R" else 0
         out = np.empty((n, steps) + value.shape[1:], dtype=value.dtype)
-        out[...] = fill
+        out[...] = np.eye(4) if name == "R" else 0
         out[index, position] = value
-        fields[key] = out.reshape((n, steps) + shape)
-    timestamp = fields[COLUMNS["timestamp"][0]]
+        columns[name] = out
     dt = np.full((n, steps), gap_dt)
-    gaps = np.diff(timestamp, axis=1) * 1e-6
+    gaps = np.diff(columns["timestamp"], axis=1) * 1e-6
     dt[:, 1:] = np.where(np.arange(1, steps)[None, :] < lengths[:, None], gaps, gap_dt)
     dt[:, 0] = 0.0
-    fields[keys.DT] = dt
-    fields[keys.IS_INIT] = (np.arange(steps)[None, :, None] == 0) & np.ones((n, 1, 1), bool)
-    tensors = {}
-    for name, (key, _) in COLUMNS.items():
-        tensor = torch.from_numpy(np.ascontiguousarray(fields[key]))
-        tensors[key] = tensor.to(dtype) if name in FLOAT_COLUMNS else tensor.to(torch.int64) if tensor.dtype in (
-            torch.int8, torch.int16, torch.int32) else tensor
-    return TensorDict(tensors, batch_size=[n, steps])
+    columns["dt"] = dt
+    columns["is_init"] = np.broadcast_to(np.arange(steps)[None, :] == 0, (n, steps))
+    return as_tensordict(columns, (n, steps), dtype)

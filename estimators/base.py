@@ -95,15 +95,19 @@ class Estimator(TensorDictModuleBase):
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict) -> dict | None:
         """Whole-sequence outputs ``[N, T, ...]`` on a fast differentiable path (flat ``[N, T]``
         inputs, ``carry`` the previous step's ``state_keys`` or empty), or None where there is
-        none; :meth:`run_sequence` takes it when gradients are wanted. Estimators without one
-        keep this default (the step-by-step reference)."""
+        none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
+        step-by-step reference where it raises :class:`~estimators.linalg.Unfactorable`.
+        Estimators without one keep this default."""
         return None
 
     def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> dict | None:
         if type(self).differentiable_sequence is Estimator.differentiable_sequence:
             return None
         inputs, carry = self._flat_sequence(sequence, state)
-        outputs = self.differentiable_sequence(*inputs, carry)
+        try:
+            outputs = self.differentiable_sequence(*inputs, carry)
+        except linalg.Unfactorable:  # the reference step repairs such tracks in float64
+            return None
         if outputs is None:
             return None
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]

@@ -22,15 +22,11 @@ import torch
 from torch import Tensor
 
 from estimators import keys
+from estimators.linalg import Unfactorable
 from estimators.kalman import initial_estimate
 
 N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
-
-
-class Unfactorable(RuntimeError):
-    """An innovation covariance was not positive definite: the caller redoes the sequence on the
-    reference path (which repairs such tracks in float64)."""
 
 
 def update(x: Tensor, P: Tensor, z: Tensor, R: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

@@ -163,11 +163,8 @@ class IMM(Estimator):
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
         if type(self) is not IMM or self.compile:
             return None
-        try:
-            return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
-                                 is_init, self.initial_acceleration_std**2, carry)
-        except dense.Unfactorable:  # the reference step repairs such tracks in float64
-            return None
+        return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
+                             is_init, self.initial_acceleration_std**2, carry)
 
     def step(self, z, R, mask, dt, is_init, state):
         r = len(self.models)

@@ -199,10 +199,7 @@ class KalmanFilter(Estimator):
         # Subclasses change the equations (the oracle's known input): they keep the reference.
         if type(self) is not KalmanFilter or self.compile:
             return None
-        try:
-            return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
-        except dense.Unfactorable:  # the reference step repairs such tracks in float64
-            return None
+        return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
 
     def step(self, z, R, mask, dt, is_init, state):
         x, P, used = self.initial_entries(z, R, mask, state)

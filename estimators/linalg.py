@@ -150,6 +150,11 @@ def cholesky_solve(L: Matrix, b: Vector) -> Vector:
     return solve_lower_transposed(L, solve_lower(L, b))
 
 
+class Unfactorable(RuntimeError):
+    """A covariance a fast path needed to factorise was not positive definite: the estimator
+    redoes the work on its reference step, which repairs such tracks in float64."""
+
+
 def symmetrise(matrix: Tensor) -> Tensor:
     """``(M + Mᵀ) / 2`` of a dense ``[*B, n, n]`` tensor."""
     return 0.5 * (matrix + matrix.mT)

@@ -108,8 +108,8 @@ def _label(metric: str) -> str:
     return f"{'MAE' if kind == 'mae' else 'σ'} {component} ({UNITS[COMPONENT_QUANTITY[component]]})"
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    # The same layout as recipes.report's tables; not imported from there, which pulls in torch.
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table (the report's too; this module imports no torch, so it lives here)."""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)
@@ -122,7 +122,7 @@ def _comparison_table(paper: _Numbers, study: _Numbers, paper_split: str) -> str
     header = ["metric", *(f"{side} {name}" for name in PAIR for side in ("paper", "study"))]
     rows = [[_label(metric), *(side.fmt(side.value(name, paper_split, metric)) for name in PAIR for side in (paper, study))]
             for metric in printed]
-    return _table(header, rows)
+    return markdown_table(header, rows)
 
 
 def _sides(results: dict, scenes: dict[str, str] | None) -> tuple[_Numbers, _Numbers]:
@@ -257,4 +257,4 @@ def conclusions_table(conclusions: list[dict]) -> str:
     """
     verdicts = {True: "yes", False: "no", None: "–"}
     rows = [[c["claim"], c["paper"], c["study"], verdicts[c["agrees"]]] for c in conclusions]
-    return _table(["claim", "paper", "study", "agrees"], rows)
+    return markdown_table(["claim", "paper", "study", "agrees"], rows)

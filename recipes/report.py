@@ -23,7 +23,7 @@ from tensordict import TensorDictBase  # noqa: E402
 from estimators import keys  # noqa: E402
 from estimators.linalg import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
-from recipes.paper import conclusions_table, headline_conclusions, paper_comparison  # noqa: E402
+from recipes.paper import conclusions_table, headline_conclusions, markdown_table, paper_comparison  # noqa: E402
 
 PAPER_PAIR = ("KalmanNet", "IMM")
 COMPONENTS = keys.STATE_NAMES
@@ -72,12 +72,6 @@ def _bold_better(values: list, lower_is_better: bool = True) -> list[str]:
     return [f"**{_fmt(v)}**" if v is not None and v == best and len(present) > 1 else _fmt(v) for v in values]
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def _get(results: dict, name: str, split: str, field: str):
     return results.get(name, {}).get(split, {}).get(field)
 
@@ -98,7 +92,7 @@ CALIBRATION_FIELDS = [(CALIBRATION, "nees_mean", "NEES, z = truth + noise from R
 def table_held_out(results: dict) -> str:
     names = [n for n in results if HELD_OUT_CENTROID in results[n]]
     rows = [[name, *(_fmt(_get(results, name, HELD_OUT_CENTROID, f)) for f, _ in HELD_OUT_FIELDS)] for name in names]
-    return _table(["estimator", *(label for _, label in HELD_OUT_FIELDS)], rows)
+    return markdown_table(["estimator", *(label for _, label in HELD_OUT_FIELDS)], rows)
 
 
 def table_scene(results: dict, split: str, names: tuple[str, ...] = PAPER_PAIR) -> str:
@@ -106,13 +100,13 @@ def table_scene(results: dict, split: str, names: tuple[str, ...] = PAPER_PAIR) 
     fields = [(f"{q}_rmse", f"RMSE {q}") for q in ("position", "velocity", "acceleration")]
     fields += [(f"mae_{c}", f"MAE {c}") for c in COMPONENTS] + [(f"sigma_{c}", f"σ {c}") for c in COMPONENTS]
     rows = [[label, *_bold_better([results[n][split].get(f) for n in names])] for f, label in fields]
-    return _table(["metric", *names], rows)
+    return markdown_table(["metric", *names], rows)
 
 
 def table_all(results: dict, splits: list[str]) -> str:
     rows = [[split, name, *(_fmt(results[name][split].get(f)) for f, _ in ALL_FIELDS)]
             for split in splits for name in results if split in results[name]]
-    return _table(["split", "estimator", *(label for _, label in ALL_FIELDS)], rows)
+    return markdown_table(["split", "estimator", *(label for _, label in ALL_FIELDS)], rows)
 
 
 def measurement_ratios(results: dict, splits: list[str]) -> list[dict]:
@@ -135,13 +129,13 @@ def table_measurement(results: dict, splits: list[str]) -> str:
     rows = [[r["split"], r["estimator"], _fmt(_get(results, r["estimator"], r["split"], "position_rmse")),
              _fmt(_get(results, MEASUREMENT, r["split"], "position_rmse")), f"{r['ratio']:.3f}", verdict(r["ratio"])]
             for r in measurement_ratios(results, splits)]
-    return _table(["split", "estimator", "RMSE pos", "measurement's", "ratio", "beats it"], rows)
+    return markdown_table(["split", "estimator", "RMSE pos", "measurement's", "ratio", "beats it"], rows)
 
 
 def table_calibration(results: dict) -> str:
     names = [n for n in results if CALIBRATION in results[n]]
     rows = [[name, *(_fmt(_get(results, name, split, f)) for split, f, _ in CALIBRATION_FIELDS)] for name in names]
-    return _table(["estimator", *(label for _, _, label in CALIBRATION_FIELDS)], rows)
+    return markdown_table(["estimator", *(label for _, _, label in CALIBRATION_FIELDS)], rows)
 
 
 def table_bias(results: dict, splits: list[str]) -> str:
@@ -149,7 +143,7 @@ def table_bias(results: dict, splits: list[str]) -> str:
               ("mean_error_y", "mean error y (m)"), ("sigma_x", "σ x (m)"), ("sigma_y", "σ y (m)")]
     rows = [[split, *(_fmt(_get(results, MEASUREMENT, split, f)) for f, _ in fields)]
             for split in splits if split in results.get(MEASUREMENT, {})]
-    return _table(["split", *(label for _, label in fields)], rows)
+    return markdown_table(["split", *(label for _, label in fields)], rows)
 
 
 def table_training(trained: dict) -> str:
@@ -157,7 +151,7 @@ def table_training(trained: dict) -> str:
               ("max_epochs", "max epochs"), ("patience", "patience"), ("skipped_steps", "skipped steps")]
     rows = [[name, *(_fmt(v) if isinstance(v := info.get(f), float) else str(v) for f, _ in fields)]
             for name, info in trained.items()]
-    return _table(["estimator", *(label for _, label in fields)], rows)
+    return markdown_table(["estimator", *(label for _, label in fields)], rows)
 
 
 # The study's split for each of the paper's: Table I on centroid targets, the drives continuous.
@@ -312,12 +306,17 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
         lines += ["## Training (early stopping on the validation loss; the best epoch's weights kept)", "",
                   table_training(metrics["config"]["trained"]), ""]
     if stage_seconds:
-        lines += ["## Time of each stage", "", _table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in stage_seconds.items()]), ""]
+        lines += ["## Time of each stage", "", markdown_table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in stage_seconds.items()]), ""]
     for scene, names in images.items():
         lines += [f"## Figures: `{scene}`", ""] + [f"![{n}](figures/{n})" for n in names] + [""]
     lines += [f"Generated {metrics['created']} with torch {metrics['versions']['torch']}; "
               f"data manifest sha256 {data['manifest_sha256'][:16]}…; the same numbers, and the configuration, in metrics.json.", ""]
-    for name, text in (("report.md", "\n".join(lines)), ("metrics.json", json.dumps(metrics, indent=1, sort_keys=True))):
-        tmp = out / f".{name}.tmp-{os.getpid()}"
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+    write_atomically(out / "report.md", "\n".join(lines))
+    write_atomically(out / "metrics.json", json.dumps(metrics, indent=1, sort_keys=True))
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write under a temporary name, then rename: a file that exists is complete."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -249,7 +249,7 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
     ``precision`` is the dtype every estimator computes in (``float32`` or ``float64``).
     Returns the metrics.json content.
     """
-    from recipes.report import write_report
+    from recipes.report import write_atomically, write_report
 
     if preset not in PRESETS:
         raise ValueError(f"preset: {preset!r}, expected one of {sorted(PRESETS)}")
@@ -330,15 +330,9 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
     clock("report", lambda: write_report(out, metrics, traces, clock.seconds))
     total = time.perf_counter() - started
     timings = {"total_seconds": round(total, 1), "stages": {k: round(v, 1) for k, v in clock.seconds.items()}}
-    _write_json(out / "timings.json", timings)
+    write_atomically(out / "timings.json", json.dumps(timings, indent=1, sort_keys=True))
     _say(f"done in {total:.0f} s: {out / 'report.md'}")
     return metrics
-
-
-def _write_json(path: Path, content: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(content, indent=1, sort_keys=True))
-    os.replace(tmp, path)
 
 
 def _rounded(value):
