@@ -113,13 +113,18 @@ class Estimator(TensorDictModuleBase):
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
 
-    def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
-        """Validate a whole ``[*B, T]`` sequence once; its step inputs flat ``[N, T, ...]`` and
-        the carried state flat ``[N, ...]``."""
+    def _check_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> None:
+        """A whole sequence's inputs checked once (unless ``validate`` is off); without ``state``
+        its first step must start every track."""
         if self.validate:
             check_step_inputs(sequence)
             if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
+
+    def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
+        """Validate a whole ``[*B, T]`` sequence once; its step inputs flat ``[N, T, ...]`` and
+        the carried state flat ``[N, ...]``."""
+        self._check_sequence(sequence, state)
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         flat = lambda t: t.reshape(-1, steps, *t.shape[len(batch) + 1:])  # noqa: E731
         inputs = [flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS]

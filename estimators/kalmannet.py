@@ -47,7 +47,6 @@ from estimators.implied_covariance import (
 )
 from estimators.kalman import initial_estimate
 from estimators.motion import ConstantAcceleration, MotionModel
-from estimators.validation import check_step_inputs
 
 # The outputs that need the covariances the gains imply (run_sequence's ``covariances``).
 COVARIANCE_OUTPUT_KEYS = (
@@ -357,10 +356,7 @@ class KalmanNet(Estimator):
         """
         if sequence.batch_dims < 1 or sequence.batch_size[-1] == 0:
             raise ValueError(f"sequence needs batch dims [*B, T] with T > 0, got batch_size {tuple(sequence.batch_size)}")
-        if self.validate:
-            check_step_inputs(sequence)
-            if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
-                raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
+        self._check_sequence(sequence, state)
         z = sequence.get(keys.MEASUREMENT_Z)
         self._check_dtype(z)
         if out_keys is not None:
