@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 from torchrl.data import Unbounded
 
-from estimators import dense, keys, native
+from estimators import backends, dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.kalman import checked_initial_acceleration_std, initial_estimate, predict_entries, schema_outputs, update_entries
@@ -154,14 +154,15 @@ class IMM(Estimator):
         return predicted, states, covs
 
     def native_step(self, inputs, state):
-        if type(self) is not IMM or not native.applicable(
-                [*inputs, *state.values()], list(self.models), parameters=(self.transition_logits,)):
+        parameters = [self.transition_logits, *(m.log_noise_std for m in self.models)]
+        if len(self.models) > native.MAX_MODELS or not backends.native_serves(self, [*inputs, *state.values()], list(self.models),
+                                                                              parameters):
             return None
         return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
-        if type(self) is not IMM or self.compile:
+        if backends.implementation(self) is not IMM or self.compile:
             return None
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
                              is_init, self.initial_acceleration_std**2, carry)
@@ -235,3 +236,7 @@ def combine(weights: Tensor, means: la.Vector, covariances: la.Matrix, model_dim
             p = covariances[d][e] if model_dim == -1 else covariances[d][e][..., :, None]
             cov[d][e] = cov[e][d] = reduce(p + spread[d] * spread[e])
     return mean, cov
+
+
+# The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
+backends.register(IMM, ("step", "_mix_and_predict"))

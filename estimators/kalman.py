@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import dense, keys, native
+from estimators import backends, dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.motion import ConstantAcceleration, MotionModel
@@ -123,8 +123,7 @@ def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: 
     else:
         first = mask.to(torch.int8).argmax(-1)  # index of the first real point
         used = torch.nn.functional.one_hot(first, mask.shape[-1]).bool() & mask
-        z0 = torch.take_along_dim(z, first[..., None, None], dim=-2).squeeze(-2)
-        R0 = torch.take_along_dim(R, first[..., None, None, None], dim=-3).squeeze(-3)
+        z0, R0 = la.select(z, first), la.select(R, first)
     batch = z.shape[:-2]
     state = torch.cat([z0, z0.new_zeros(*batch, 2)], dim=-1)
     covariance = z.new_zeros(*batch, 6, 6)
@@ -190,14 +189,12 @@ class KalmanFilter(Estimator):
             self.motion.transition_entries(dt), self.motion.process_noise_entries(dt))
 
     def native_step(self, inputs, state):
-        # Subclasses change the equations (the oracle's known input): they keep the torch path.
-        if type(self) is not KalmanFilter or not native.applicable([*inputs, *state.values()], [self.motion]):
+        if not backends.native_serves(self, [*inputs, *state.values()], [self.motion], [self.motion.log_noise_std]):
             return None
         return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
-        # Subclasses change the equations (the oracle's known input): they keep the reference.
-        if type(self) is not KalmanFilter or self.compile:
+        if backends.implementation(self) is not KalmanFilter or self.compile:
             return None
         return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
 
@@ -218,3 +215,7 @@ class KalmanFilter(Estimator):
             log_likelihoods.append(out["log_likelihood"])
         return schema_outputs(prior_state, prior_cov, la.pack(x, like=dt), la.pack(P, like=dt),
                               residuals, covariances, log_likelihoods, updates)
+
+
+# The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
+backends.register(KalmanFilter, ("step", "initial_entries", "predict_entries"))

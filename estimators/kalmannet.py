@@ -40,7 +40,8 @@ from torch.nn import functional as nnf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 
-from estimators import keys, native, native_kalmannet
+from estimators import backends, keys, native_kalmannet
+from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.implied_covariance import (
     UNKNOWN, assemble_covariance, implied_covariance, known_entries, log_likelihood_from_cholesky,
@@ -280,20 +281,16 @@ class KalmanNet(Estimator):
     def native_step(self, inputs, state):
         return self._step(*inputs, state, use_kernel=True) if self._kernel_applies([*inputs, *state.values()]) else None
 
-    def _kernel_serves(self) -> bool:
-        """The kernels compute exactly these classes (a subclass may change the equations)."""
-        return self.native and type(self) is KalmanNet and type(self.gain_network) is GainNetwork
-
     def _kernel_applies(self, tensors) -> bool:
-        """Whether :func:`estimators.native_kalmannet.run_kalmannet` can run the recurrence:
-        the conditions of :func:`estimators.native.applicable`, no gradient wanted."""
-        return self._kernel_serves() and native.applicable(list(tensors), (), tuple(self.parameters()))
+        """Whether :func:`estimators.native_kalmannet.run_kalmannet` can run the recurrence
+        (:func:`estimators.backends.native_serves`, no gradient wanted)."""
+        return backends.native_serves(self, list(tensors), [self.gain_network])
 
     def _kernel_trains(self, tensors) -> bool:
         """Whether :func:`estimators.native_kalmannet.train_kalmannet` can run a training pass: gradients
         wanted for the network's weights and for nothing else (no input needs one)."""
-        return (self._kernel_serves() and torch.is_grad_enabled() and any(p.requires_grad for p in self.gain_network.parameters())
-                and native.applicable(list(tensors), ()))
+        return (backends.needs_gradient((), self.gain_network.parameters())
+                and backends.native_serves(self, list(tensors), [self.gain_network], training=True))
 
     def _kernel_recurrence(self, z, updates, transition, is_init, init_state, state, R=None, init_cov=None, train=False) -> dict:
         """The recurrence over ``[N, T, ...]`` sequences on the kernel: ``_recurrence``'s
@@ -520,9 +517,7 @@ class KalmanNet(Estimator):
             last = torch.where(updates, index, -1).amax(-1).clamp_min(0)
 
             def pick(value, which):  # value [*L, P, ...] at the update ``which`` [*L]
-                lead = which.ndim
-                index = which.reshape(*which.shape, *([1] * (value.ndim - lead)))
-                return torch.take_along_dim(value, index, dim=lead).squeeze(lead)
+                return la.select(value, which)
 
         # Select on the 4x4 and 2x4 blocks, then assemble once. A restart's state is its
         # first point: its observed block is that point's R, its error independent of the
@@ -554,3 +549,8 @@ class KalmanNet(Estimator):
             keys.KALMANNET_COVARIANCE_VALID: covariance_valid,
             keys.KALMANNET_INNOVATION_VALID: innovation_valid,
         }
+
+
+# The kernels (estimators/kernels/kalmannet*.cpp) compute these equations.
+backends.register(GainNetwork, ("forward",))
+backends.register(KalmanNet, ("step", "_step", "_recurrence", "_loop_recurrence", "_covariance_outputs", "_fresh_state"))

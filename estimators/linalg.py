@@ -155,6 +155,15 @@ class Unfactorable(RuntimeError):
     redoes the work on its reference step, which repairs such tracks in float64."""
 
 
+def select(value: Tensor, index: Tensor) -> Tensor:
+    """``value[..., index[...], ...]``: one entry of dim ``index.ndim`` per leading position,
+    ``[*L, P, *rest] -> [*L, *rest]``. A gather over explicit expands (``take_along_dim``'s
+    broadcast fixes the batch size under ``torch.export``)."""
+    lead = index.ndim
+    expanded = index.reshape(*index.shape, *[1] * (value.ndim - lead)).expand(*index.shape, 1, *value.shape[lead + 1:])
+    return value.gather(lead, expanded).squeeze(lead)
+
+
 def symmetrise(matrix: Tensor) -> Tensor:
     """``(M + Mᵀ) / 2`` of a dense ``[*B, n, n]`` tensor."""
     return 0.5 * (matrix + matrix.mT)

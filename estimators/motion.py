@@ -28,7 +28,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from estimators import linalg
+from estimators import backends, linalg
 
 
 def _per_axis(block: list) -> list:
@@ -176,3 +176,8 @@ class ConstantTurn(MotionModel):
 
     def extra_repr(self) -> str:
         return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()
+
+
+# The step kernel (estimators/kernels/filters.cpp) knows these three models by their kind.
+for _model in (ConstantVelocity, ConstantAcceleration, ConstantTurn):
+    backends.register(_model, ("transition_entries", "process_noise_entries", "transition", "process_noise", "noise_std"))

@@ -1,4 +1,4 @@
-// Fused CPU kernels of one Kalman filter step and one IMM step (loaded by estimators/native.py).
+// Fused CPU kernels of one Kalman filter step and one IMM step (registered as operators by ops.cpp).
 //
 // The same equations as estimators/kalman.py and estimators/imm.py (those are the reference
 // and the tests compare the two), written for speed: each block of tracks is loaded into SIMD
@@ -10,13 +10,11 @@
 // Lanes whose float32 posterior is not Cholesky-factorable are recomputed in float64 and cast
 // back, as the torch path's float64 fallback does. Threads split the blocks.
 
+#include "kernels.h"
 #include "simd.h"
 
 namespace {
 
-constexpr int kMaxModels = 8;
-
-enum Kind : int64_t { kConstantVelocity = 0, kConstantAcceleration = 1, kConstantTurn = 2 };
 
 // Nonzero pattern of F, bit 6*i + k set where F[i][k] may be nonzero (state x, y, vx, vy, ax, ay).
 constexpr uint64_t bit(int i, int k) { return uint64_t(1) << (6 * i + k); }
@@ -27,30 +25,6 @@ constexpr uint64_t kPatternCT = bit(0, 0) | bit(0, 2) | bit(0, 3) | bit(1, 1) | 
 
 }  // namespace
 
-extern "C" {
-struct KbModel {
-  int64_t kind;
-  double turn_rate;
-  double noise_variance;
-};
-
-// One step's arrays, all contiguous, tracks outermost. KF: state_in/cov_in are the previous
-// posterior [n, 6], [n, 6, 6]. IMM: prob_in [n, r], state_in [n, r, 6], cov_in [n, r, 6, 6].
-struct KbStep {
-  int64_t n, points, has_state, fallback, n_models, threads;
-  double initial_acceleration_variance;
-  const KbModel* models;
-  const double* transition;             // [r, r], row i -> column j
-  const double* initial_probabilities;  // [r]
-  const void *z, *R, *dt;
-  const uint8_t *mask, *is_init;
-  const void *prob_in, *state_in, *cov_in;
-  void *prior_state, *prior_cov, *post_state, *post_cov, *residual, *innovation_cov, *log_likelihood;
-  uint8_t* updates;
-  void *prior_prob, *prob, *model_state, *model_cov;  // IMM only
-  int64_t repaired;                                   // out: tracks recomputed in float64
-};
-}
 
 namespace {
 
@@ -450,11 +424,7 @@ void run(KbStep& a) {
 
 }  // namespace
 
-extern "C" {
-int64_t kb_abi_version() { return 2; }
-int64_t kb_max_models() { return kMaxModels; }
-void kb_kalman_step_float32(KbStep* a) { run<float, kalman_block<float, float>, kalman_block<double, float>>(*a); }
-void kb_kalman_step_float64(KbStep* a) { run<double, kalman_block<double, double>, nullptr>(*a); }
-void kb_imm_step_float32(KbStep* a) { run<float, imm_block<float, float>, imm_block<double, float>>(*a); }
-void kb_imm_step_float64(KbStep* a) { run<double, imm_block<double, double>, nullptr>(*a); }
-}
+void kb_kalman_step_float32(KbStep& a) { run<float, kalman_block<float, float>, kalman_block<double, float>>(a); }
+void kb_kalman_step_float64(KbStep& a) { run<double, kalman_block<double, double>, nullptr>(a); }
+void kb_imm_step_float32(KbStep& a) { run<float, imm_block<float, float>, imm_block<double, float>>(a); }
+void kb_imm_step_float64(KbStep& a) { run<double, imm_block<double, double>, nullptr>(a); }

@@ -196,7 +196,7 @@ template <typename S, typename V> void kalmannet_block(const KbKalmanNet& a, con
   auto& state = ws.state;
   if (a.has_state)
     for (int k = 0; k < kStates; ++k)
-      for (int i = 0; i < kStateDims[k]; ++i) state[k][i] = load<V>(static_cast<const S*>(a.state_in[k]), kStateDims[k], i, b);
+      for (int i = 0; i < kStateSizes[k]; ++i) state[k][i] = load<V>(static_cast<const S*>(a.state_in[k]), kStateSizes[k], i, b);
 
   for (int64_t t = 0; t < T; ++t) {
     // Predict, or (re)start: x0 from the first point, hidden states from Q0, Σ0, S0.
@@ -222,7 +222,7 @@ template <typename S, typename V> void kalmannet_block(const KbKalmanNet& a, con
       }
       for (int i = 0; i < kN; ++i) state[kLastZ][i] = restart ? init[i] : state[kLastZ][i];
       for (int h = 0; h < 3; ++h)
-        for (int i = 0; i < kStateDims[kHiddenQ + h]; ++i) state[kHiddenQ + h][i] = restart ? splat<V>(initial[h][i]) : state[kHiddenQ + h][i];
+        for (int i = 0; i < kStateSizes[kHiddenQ + h]; ++i) state[kHiddenQ + h][i] = restart ? splat<V>(initial[h][i]) : state[kHiddenQ + h][i];
     }
     for (int i = 0; i < kM; ++i) store(static_cast<S*>(a.prior_state), T * kM, t * kM + i, b, x[i]);
 
@@ -300,7 +300,7 @@ template <typename S, typename V> void kalmannet_block(const KbKalmanNet& a, con
     if (a.covariances) store_step_covariance<V, S>(a, b, t, is_init, step_covariance);
     for (int i = 0; i < kM; ++i) state[kPosterior][i] = x[i];
     for (int k = 0; k < kStates; ++k)
-      for (int i = 0; i < kStateDims[k]; ++i) store(static_cast<S*>(a.state_out[k]), T * kStateDims[k], t * kStateDims[k] + i, b, state[k][i]);
+      for (int i = 0; i < kStateSizes[k]; ++i) store(static_cast<S*>(a.state_out[k]), T * kStateSizes[k], t * kStateSizes[k] + i, b, state[k][i]);
   }
 }
 
@@ -318,9 +318,5 @@ template <typename S> void run_kalmannet(const KbKalmanNet& a) {
 
 }  // namespace
 
-extern "C" {
-int64_t kb_kalmannet_weights() { return kWeights; }
-int64_t kb_kalmannet_tape_fields() { return kTapeFields; }
-void kb_kalmannet_float32(const KbKalmanNet* a) { run_kalmannet<float>(*a); }
-void kb_kalmannet_float64(const KbKalmanNet* a) { run_kalmannet<double>(*a); }
-}
+void kb_kalmannet_float32(const KbKalmanNet& a) { run_kalmannet<float>(a); }
+void kb_kalmannet_float64(const KbKalmanNet& a) { run_kalmannet<double>(a); }

@@ -1,72 +1,17 @@
 // KalmanNet on the CPU: what the forward (kalmannet.cpp) and the backward (kalmannet_backward.cpp)
-// kernels share: the argument struct, the gain network's layers on SIMD vectors (one lane per
-// track) and the training tape. Loaded by estimators/native_kalmannet.py.
+// kernels share: the gain network's layers on SIMD vectors (one lane per
+// track) and the training tape. Registered as operators by ops.cpp.
 #pragma once
 
+#include "kernels.h"
 #include "simd.h"
 
 #pragma GCC optimize("fp-contract=fast")  // a * b + c as one FMA: the point of the layout
 
-extern "C" {
-// Weights in the computation dtype and torch's layouts (Linear [out, in], GRUCell [3H, in]
-// with gates r, z, n), except FC2's output weight, given transposed [fc2_hidden, 24].
-enum KbWeight : int {
-  kFc5W, kFc5B, kGruQWih, kGruQWhh, kGruQBih, kGruQBhh, kFc6W, kFc6B,
-  kGruSigmaWih, kGruSigmaWhh, kGruSigmaBih, kGruSigmaBhh, kFc1W, kFc1B, kFc7W, kFc7B,
-  kGruSWih, kGruSWhh, kGruSBih, kGruSBhh, kFc2HiddenW, kFc2HiddenB, kFc2OutWT, kFc2OutB,
-  kFc3W, kFc3B, kFc4W, kFc4B, kWeights
-};
-
-// The recurrent state, in the order of KalmanNet.state_keys: posterior, h_Q, h_Σ, h_S, last
-// posterior, previous posterior, last prior, last measurement.
-enum KbState : int { kPosterior, kHiddenQ, kHiddenSigma, kHiddenS, kLastPosterior, kPreviousPosterior, kLastPrior, kLastZ, kStates };
-
-// All arrays contiguous, tracks outermost. Inputs [n, T, ...]: z [P, 4], transition [6, 6],
-// init_state [6], updates [P] (which points update), is_init. state_in [n, d] (when
-// has_state); outputs [n, T, d] for every state, prior_state [n, T, 6], gain [n, T, P, 6, 4]
-// and residual [n, T, P, 4] (zero where a point does not update). With `covariances`, also the
-// covariances the gains imply (estimators/implied_covariance.py), from R [n, T, P, 4, 4] and
-// init_cov [n, T, 6, 6]: prior_cov and post_cov [n, T, 6, 6], innovation_cov [n, T, P, 4, 4],
-// log_likelihood [n, T, P], covariance_valid [n, T], innovation_valid [n, T, P].
-// Training (tape != null): the forward also writes what the backward needs into the tape,
-// rows [offsets[field], offsets[field + 1]) per KbTape field, one column per (step, point,
-// track) of a sequence padded to whole blocks, u = (t P + p) n_pad + track; the backward
-// reads it and the output gradients (grad_*, null where zero) and writes the deltas of every
-// layer's pre-activations into the tape's last fields, zero where a point did not update.
-// The weight gradients are then products delta X^T over all columns (done by the caller),
-// except FC2's: its 2080 hidden values per update are recomputed in the backward and its
-// gradients accumulated there (grad_fc2: hidden weight, hidden bias, output weight, output
-// bias, torch layouts), which saves writing and reading two rows of 2080 per column.
-enum KbTape : int {
-  kTapeF4, kTapeF3, kTapeF12, kTapeNorms, kTapeA5, kTapeHq, kTapeGatesQ, kTapeSigmaIn, kTapeHsigma, kTapeGatesSigma,
-  kTapeSIn, kTapeHs, kTapeGatesS, kTapeFc2In, kTapeFc3In, kTapeFc4In, kTapeHsigmaNew,
-  kTapeD5, kTapeDgiQ, kTapeDghQ, kTapeD6, kTapeDgiSigma, kTapeDghSigma, kTapeD1, kTapeD7, kTapeDgiS, kTapeDghS,
-  kTapeD2b, kTapeD3, kTapeD4, kTapeFields
-};
-
-struct KbKalmanNet {
-  int64_t n, steps, points, has_state, threads, in_mult, fc2_hidden, covariances;
-  const void* weights[kWeights];
-  const void *initial_q, *initial_sigma, *initial_s, *state_scale;  // state_scale: null for ones
-  const void *z, *transition, *init_state, *R, *init_cov;
-  const uint8_t *updates, *is_init;
-  const void* state_in[kStates];
-  void* state_out[kStates];
-  void *prior_state, *gain, *residual, *prior_cov, *post_cov, *innovation_cov, *log_likelihood;
-  uint8_t *covariance_valid, *innovation_valid;
-  void* tape;
-  int64_t n_pad;                // tracks padded to whole blocks
-  const int64_t* tape_offsets;  // [kTapeFields + 1]
-  const void* grad_state[kStates];
-  const void *grad_prior, *grad_gain, *grad_residual;
-  void* grad_fc2[4];
-};
-}
 
 namespace {
 
 constexpr int kM = 6, kN = 4, kGain = kM * kN;
-constexpr int kStateDims[kStates] = {kM, kM * kM, kM * kM, kN * kN, kM, kM, kM, kN};
 constexpr int kChunk = 64;  // FC2 hidden units computed before they are consumed
 
 template <typename V> inline V relu(V x) { return x < Scalar<V>(0) ? V{} : x; }  // NaN stays NaN, as torch's
@@ -158,12 +103,16 @@ template <typename S> struct Network {
 // the padding of a last block), zero elsewhere, so that padding never reaches a gradient.
 template <typename S> struct Tape {
   explicit Tape(const KbKalmanNet& a)
-      : base(static_cast<S*>(a.tape)), stride(a.steps * a.points * a.n_pad), offsets(a.tape_offsets) {}
-  S* at(int field, int row, int64_t column) const { return base + (offsets[field] + row) * stride + column; }
+      : base(static_cast<S*>(a.tape)), deltas(static_cast<S*>(a.tape_deltas)), stride(a.steps * a.points * a.n_pad),
+        offsets(a.tape_offsets) {}
+  // The forward's fields lie in `base`, the backward's deltas (kTapeD5 on) in `deltas`.
+  S* row(int64_t r) const { return r < offsets[kTapeD5] ? base + r * stride : deltas + (r - offsets[kTapeD5]) * stride; }
+  S* at(int field, int row_in_field, int64_t column) const { return row(offsets[field] + row_in_field) + column; }
   void zero(int first_field, int end_field, int64_t column, int count) const {
-    for (int64_t row = offsets[first_field]; row < offsets[end_field]; ++row) std::memset(base + row * stride + column, 0, count * sizeof(S));
+    for (int64_t r = offsets[first_field]; r < offsets[end_field]; ++r) std::memset(row(r) + column, 0, count * sizeof(S));
   }
   S* base;
+  S* deltas;
   int64_t stride;
   const int64_t* offsets;
 };

@@ -222,10 +222,10 @@ void kalmannet_backward_block(const KbKalmanNet& a, const Network<S>& net, Backw
   const Tape<S> tape(a);
   auto& adjoint = bw.adjoint;
   for (int k = 0; k < kStates; ++k)
-    for (int i = 0; i < kStateDims[k]; ++i) adjoint[k][i] = V{};
+    for (int i = 0; i < kStateSizes[k]; ++i) adjoint[k][i] = V{};
   for (int64_t t = T - 1; t >= 0; --t) {
     for (int k = 0; k < kStates; ++k)
-      for (int i = 0; i < kStateDims[k]; ++i) add_gradient<V, S>(a.grad_state[k], T * kStateDims[k], t * kStateDims[k] + i, b, adjoint[k][i]);
+      for (int i = 0; i < kStateSizes[k]; ++i) add_gradient<V, S>(a.grad_state[k], T * kStateSizes[k], t * kStateSizes[k] + i, b, adjoint[k][i]);
     for (int64_t p = P - 1; p >= 0; --p) {
       const int64_t tp = t * P + p;
       const auto valid = load_flag<V>(a.updates, T * P, tp, b);
@@ -274,7 +274,7 @@ void kalmannet_backward_block(const KbKalmanNet& a, const Network<S>& net, Backw
         adjoint[kLastPrior][i] = valid ? -f4_bar[i] : saved[kLastPrior][i];
       }
       for (int k : {kHiddenQ, kHiddenSigma, kHiddenS})
-        for (int i = 0; i < kStateDims[k]; ++i) adjoint[k][i] = valid ? adjoint[k][i] : saved[k][i];
+        for (int i = 0; i < kStateSizes[k]; ++i) adjoint[k][i] = valid ? adjoint[k][i] : saved[k][i];
     }
     for (int i = 0; i < kM; ++i) add_gradient<V, S>(a.grad_prior, T * kM, t * kM + i, b, adjoint[kPosterior][i]);
     // Back through the prediction x = F x_post; a restart depends on nothing before it.
@@ -291,7 +291,7 @@ void kalmannet_backward_block(const KbKalmanNet& a, const Network<S>& net, Backw
       for (int k = 0; k < kM; ++k) adjoint[kPosterior][k] = previous[k];
     }
     for (int k = 0; k < kStates; ++k)
-      for (int i = 0; i < kStateDims[k]; ++i) adjoint[k][i] = restart ? V{} : adjoint[k][i];
+      for (int i = 0; i < kStateSizes[k]; ++i) adjoint[k][i] = restart ? V{} : adjoint[k][i];
   }
 }
 
@@ -336,7 +336,5 @@ template <typename S> void run_kalmannet_backward(const KbKalmanNet& a) {
 
 }  // namespace
 
-extern "C" {
-void kb_kalmannet_backward_float32(const KbKalmanNet* a) { run_kalmannet_backward<float>(*a); }
-void kb_kalmannet_backward_float64(const KbKalmanNet* a) { run_kalmannet_backward<double>(*a); }
-}
+void kb_kalmannet_backward_float32(const KbKalmanNet& a) { run_kalmannet_backward<float>(a); }
+void kb_kalmannet_backward_float64(const KbKalmanNet& a) { run_kalmannet_backward<double>(a); }

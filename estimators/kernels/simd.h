@@ -1,14 +1,22 @@
 // What the kernels share: SIMD vector types (one lane per track), lane-wise loads and stores of
 // a block of tracks, vectorised exp, and the split of the tracks over threads.
+//
+// Portable: the vectors are GCC/Clang vector extensions, which compile to AVX-512, AVX2 or SSE
+// on x86-64 and to NEON on aarch64 (a 32-byte vector is two NEON registers); the only
+// instruction-set code, the streaming stores, is guarded, with a plain store elsewhere.
 #pragma once
+
+#include "kernels.h"
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#if defined(__x86_64__) || defined(_M_X64)
 #include <immintrin.h>
+#endif
 #include <limits>
-#include <thread>
+#include <atomic>
 #include <type_traits>
 #include <vector>
 
@@ -117,7 +125,13 @@ template <typename V> inline void stream(void* p, V v) {
   std::memcpy(p, &v, sizeof(V));
 #endif
 }
-inline void stream_fence() { _mm_sfence(); }
+inline void stream_fence() {
+#if defined(__x86_64__) || defined(_M_X64)
+  _mm_sfence();  // streaming stores are weakly ordered
+#else
+  std::atomic_thread_fence(std::memory_order_release);
+#endif
+}
 
 // Lane l of a block is track idx[l]; idx is padded to the full width by repeating its last
 // track, so every lane holds real, finite numbers. Stores write the first `count` lanes.
@@ -153,16 +167,15 @@ template <int L, typename Fn> inline void for_each_block(int64_t begin, int64_t 
   }
 }
 
-// fn(part, begin, end) on `parts` contiguous ranges of [0, n) that start at multiples of L, one
-// thread each (the calling thread takes part 0).
+// fn(part, begin, end) on `parts` contiguous ranges of [0, n) that start at multiples of L, on
+// torch's intra-op threads (kb_parallel).
 template <int L, typename Fn> inline void parallel_parts(int64_t n, int64_t parts, Fn fn) {
   const int64_t blocks = (n + L - 1) / L;
   parts = std::max<int64_t>(1, std::min(parts, blocks));
   auto bound = [&](int64_t part) { return std::min(n, blocks * part / parts * L); };
-  std::vector<std::thread> pool;
-  for (int64_t part = 1; part < parts; ++part) pool.emplace_back([&, part] { fn(part, bound(part), bound(part + 1)); });
-  fn(0, bound(0), bound(1));
-  for (auto& thread : pool) thread.join();
+  auto run = [&](int64_t part) { fn(part, bound(part), bound(part + 1)); };
+  if (parts == 1) return run(0);
+  kb_parallel(parts, [](void* context, int64_t part) { (*static_cast<decltype(run)*>(context))(part); }, &run);
 }
 
 }  // namespace

@@ -7,8 +7,9 @@ import torch
 from tensordict import TensorDict
 
 from estimators import (
-    IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, Estimator, KalmanFilter, KalmanNet, OracleFilter, keys, native,
-    native_kalmannet, rollout,
+    IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, Estimator, KalmanFilter, KalmanNet, MotionModel, OracleFilter,
+    backends, keys,
+    native, native_kalmannet, rollout,
 )
 from estimators.linalg import is_positive_definite
 from estimators.testing import random_sequence
@@ -26,7 +27,7 @@ TOLERANCE = {torch.float64: dict(rtol=1e-9, atol=1e-9), torch.float32: dict(rtol
 
 
 # Without a C++ compiler there is no kernel and the torch path serves (with a warning).
-pytestmark = pytest.mark.skipif(native._compiler() is None, reason="no C++ compiler here")
+pytestmark = pytest.mark.skipif(native.compiler() is None, reason="no C++ compiler here")
 
 
 def test_kernel_builds_here():
@@ -91,14 +92,56 @@ def test_gradients_take_the_torch_path(spy):
 
 @pytest.mark.parametrize("estimator", [
     KalmanFilter(native=False),
-    OracleFilter(),  # a subclass: other equations
-    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {})()),  # a motion model the kernel does not know
+    OracleFilter(),  # a subclass overriding the step's equations
+    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"transition_entries": ConstantAcceleration.transition_entries})()),
     IMM(models=[ConstantVelocity() for _ in range(9)]),  # more models than the kernel holds
-], ids=["switched-off", "subclass", "custom-motion", "nine-models"])
+    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"process_noise_entries": lambda self, dt: MotionModel.process_noise_entries(self, dt)})()),
+], ids=["switched-off", "oracle-equations", "custom-transition", "nine-models", "custom-noise"])
 def test_kernel_is_not_used_where_it_does_not_apply(estimator, spy):
     with torch.no_grad():
         rollout(estimator, random_sequence(batch=2, steps=3, n_points=1))
     assert not spy
+
+
+class _LoggingKalmanFilter(KalmanFilter):
+    """A subclass that changes no equation: it keeps the kernel."""
+
+    calls = 0
+
+    def native_step(self, inputs, state):
+        self.calls += 1
+        return super().native_step(inputs, state)
+
+
+class _ScaledStepKalmanFilter(KalmanFilter):
+    """A subclass overriding the step with an equivalent one, and saying so."""
+
+    def step(self, *args):
+        return super().step(*args)
+
+
+def test_backend_is_chosen_by_the_registry_and_a_subclass_can_join(spy):
+    seq = random_sequence(batch=2, steps=3, n_points=1)
+    logging, scaled = _LoggingKalmanFilter(), _ScaledStepKalmanFilter()
+    with torch.no_grad():
+        rollout(logging, seq)
+        assert len(spy) == 3 and logging.calls == 3  # its own forward ran, on the kernel
+        assert backends.implementation(scaled) is None  # an overridden equation: the reference
+        rollout(scaled, seq)
+        assert len(spy) == 3
+        backends.register(_ScaledStepKalmanFilter)  # it joins KalmanFilter's kernel
+        try:
+            assert backends.implementation(scaled) is KalmanFilter
+            rollout(scaled, seq)
+            assert len(spy) == 6
+        finally:
+            del backends._REGISTRY[_ScaledStepKalmanFilter]
+    inputs = [seq[keys.MEASUREMENT_Z][:, 0]]
+    assert backends.choose(logging, inputs) == backends.NATIVE
+    assert backends.choose(KalmanFilter(native=False), inputs) == backends.EAGER
+    assert backends.choose(KalmanFilter(compile=True, native=False), inputs) == backends.COMPILED
+    with pytest.raises(ValueError, match="no registered base"):
+        backends.register(type("Alone", (Estimator,), {}))
 
 
 def test_float32_fallback_repairs_what_float32_cannot_represent():
@@ -131,7 +174,7 @@ def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy
     broken.write_text("this is not C++\n")
     monkeypatch.setattr(native, "SOURCES", (broken, *native.SOURCES[1:]))
     monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path / "cache"))
-    native._library.cache_clear()
+    native._loaded.cache_clear()
     try:
         with pytest.warns(UserWarning, match="native kernels unavailable"):
             assert not native.available()
@@ -144,17 +187,17 @@ def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy
         torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=0, atol=0)
         assert not list((tmp_path / "cache").glob("*.tmp")), "a failed build left a partial file"
     finally:
-        native._library.cache_clear()
+        native._loaded.cache_clear()
 
 
 def test_switched_off_by_environment(monkeypatch):
     monkeypatch.setenv("KALMANBENCH_NATIVE", "0")
-    native._library.cache_clear()
+    native._loaded.cache_clear()
     try:
         assert not native.available()
     finally:
         monkeypatch.delenv("KALMANBENCH_NATIVE")
-        native._library.cache_clear()
+        native._loaded.cache_clear()
     assert native.available()
 
 
@@ -242,7 +285,8 @@ def test_kalmannet_gradients_and_subclasses_take_the_torch_path(kalmannet_spy):
     knet = KalmanNet()
     out = knet.run_sequence(seq)
     assert not kalmannet_spy and out[keys.POSTERIOR_STATE].requires_grad  # training
-    for model in (KalmanNet(native=False), type("Custom", (KalmanNet,), {})()):
+    custom_step = type("Custom", (KalmanNet,), {"_step": lambda self, *args, **kwargs: KalmanNet._step(self, *args, **kwargs)})
+    for model in (KalmanNet(native=False), custom_step()):
         with torch.no_grad():
             model.run_sequence(seq)
     assert not kalmannet_spy

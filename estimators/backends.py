@@ -1,0 +1,121 @@
+"""Which implementation runs an estimator: decided here, in one place, in three words.
+
+* ``"eager"``: the torch reference, step by step (any device, differentiable);
+* ``"compiled"``: the same torch code under :func:`torch.compile` (``compile=True``);
+* ``"native"``: the fused kernels of :mod:`estimators.native` (``torch.ops.kalmanbench``).
+
+A kernel, and the dense differentiable path of :mod:`estimators.dense`, computes the
+equations of one class. Each such class is registered here with the methods that hold those
+equations. An object is served by the nearest registered class in its method resolution
+order whose equation methods it has not overridden: a subclass that adds logging or a
+property keeps the kernel, a subclass that overrides ``step`` or ``predict_entries`` (the
+oracle's known input) takes the reference, and a subclass whose override is equivalent joins
+with :func:`register`. Motion models are registered the same way (the kernels know three).
+
+Example:
+    >>> from estimators import KalmanFilter, backends
+    >>> class LoggingKalmanFilter(KalmanFilter):
+    ...     pass
+    >>> backends.implementation(LoggingKalmanFilter()) is KalmanFilter
+    True
+    >>> backends.choose(LoggingKalmanFilter(native=False), [])
+    'eager'
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from torch import Tensor
+
+EAGER, COMPILED, NATIVE = "eager", "compiled", "native"
+BACKENDS = (EAGER, COMPILED, NATIVE)
+
+# class -> (the class whose equations its kernel computes, the methods holding them)
+_REGISTRY: dict[type, tuple[type, tuple[str, ...]]] = {}
+
+
+def register(cls: type, equations: Iterable[str] = ()) -> type:
+    """Declare that a kernel (and the dense path) computes ``cls``'s equations.
+
+    Args:
+        cls: an estimator, gain network or motion model class.
+        equations: the methods whose arithmetic the kernel replaces; a subclass overriding
+            any of them is no longer served by ``cls``'s kernel. Empty for a subclass whose
+            overrides are equivalent: it joins its nearest registered base's kernel.
+    """
+    if equations:
+        _REGISTRY[cls] = (cls, tuple(equations))
+        return cls
+    base = next((b for b in cls.__mro__[1:] if b in _REGISTRY), None)
+    if base is None:
+        raise ValueError(f"{cls.__name__}: no registered base class to join; give its equation methods")
+    _REGISTRY[cls] = _REGISTRY[base]
+    return cls
+
+
+def implementation_class(cls: type) -> type | None:
+    """The class whose kernel computes ``cls``'s equations, or None."""
+    for base in cls.__mro__:
+        if base in _REGISTRY:
+            kernel_class, equations = _REGISTRY[base]
+            # An overridden equation method: the nearest registered base no longer applies.
+            return kernel_class if all(getattr(cls, name) is getattr(base, name) for name in equations) else None
+    return None
+
+
+def implementation(obj) -> type | None:
+    """:func:`implementation_class` of ``obj``'s class."""
+    return implementation_class(type(obj))
+
+
+def needs_gradient(tensors: Iterable[Tensor], parameters: Iterable[Tensor] = ()) -> bool:
+    """Whether autograd would record anything computed from ``tensors`` and ``parameters``."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in (*tensors, *parameters))
+
+
+def kernel_accepts(tensors: Sequence[Tensor]) -> bool:
+    """Whether the kernels can read these tensors: on the CPU, one float dtype (float32 or
+    float64), not empty, not fake (tracing), and the kernels built."""
+    from estimators import native
+
+    if not tensors or tensors[0].dtype not in (torch.float32, torch.float64) or tensors[0].numel() == 0:
+        return False
+    dtype = tensors[0].dtype
+    if any(t.device.type != "cpu" or (t.is_floating_point() and t.dtype != dtype) for t in tensors):
+        return False
+    if any(isinstance(t, torch._subclasses.FakeTensor) for t in tensors) or torch.compiler.is_compiling():
+        return False  # tracing takes the reference, which torch.compile and torch.export see through
+    return native.available()
+
+
+def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (), parameters: Sequence[Tensor] = (),
+                  training: bool = False) -> bool:
+    """Whether ``estimator``'s kernel runs this call.
+
+    Args:
+        estimator: its ``native`` flag and its class (and ``components``'), by :func:`implementation`.
+        tensors: the call's inputs and state.
+        components: the objects whose equations the kernel also computes (motion models, the
+            gain network); each must have a registered implementation.
+        parameters: the tensors the step reads beyond ``estimator.parameters()`` (a noise
+            std bound as a plain tensor still carries its gradient).
+        training: the call wants gradients of the estimator's parameters (only KalmanNet's
+            training kernel gives them); otherwise nothing may need a gradient.
+    """
+    if not estimator.native or implementation(estimator) is None or any(implementation(c) is None for c in components):
+        return False
+    if training:
+        if needs_gradient(tensors):
+            return False  # the training kernel differentiates the weights only
+    elif needs_gradient(tensors, (*estimator.parameters(), *parameters)):
+        return False
+    return kernel_accepts(tensors)
+
+
+def choose(estimator, tensors: Sequence[Tensor], components: Sequence = ()) -> str:
+    """Which of :data:`BACKENDS` runs ``estimator``'s step on these inputs (for logs and tests)."""
+    if native_serves(estimator, tensors, components):
+        return NATIVE
+    return COMPILED if getattr(estimator, "compile", False) else EAGER

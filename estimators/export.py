@@ -1,0 +1,170 @@
+"""Estimators as ``torch.export`` programs: one step, or a sequence of a fixed length, on plain
+tensors, for a number of tracks chosen at run time.
+
+A deployed filter runs without Python's tensordicts and without the input checks, whose
+branches depend on the data: :class:`StepProgram` takes ``(z, R, mask, dt, is_init, *state)``
+and returns the step's outputs in :attr:`StepProgram.output_keys` order, the state first.
+Check inputs before they reach the program with :func:`estimators.validation.check_step_inputs`
+where they come from an untrusted source. The traced equations are the torch reference
+(the kernels step aside while tracing); the float32 repair of unfactorable tracks is kept, as
+a ``torch.cond`` that recomputes the batch in float64 only when some track needs it. A new
+track is one whose ``is_init`` is True; its state entries are ignored, so a pipeline starts
+from :func:`fresh_state`.
+
+Example:
+    >>> import torch
+    >>> from estimators import KalmanFilter, export
+    >>> from estimators.testing import random_sequence
+    >>> program = export.export_step(KalmanFilter(), n_points=2)
+    >>> step = random_sequence(batch=7, steps=1, n_points=2)[:, 0]
+    >>> inputs = export.step_inputs(step)
+    >>> outputs = program.module()(*inputs, *export.fresh_state(KalmanFilter(), 7))
+    >>> outputs[0].shape                                   # the posterior state of 7 tracks
+    torch.Size([7, 6])
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+
+from estimators import keys, linalg
+from estimators.base import Estimator
+
+# Tracks the example inputs hold while tracing; any count >= 2 runs the program (export
+# specialises sizes 0 and 1).
+_EXAMPLE_TRACKS = 3
+
+
+def step_inputs(step: TensorDictBase) -> tuple[Tensor, ...]:
+    """``(z, R, mask, dt, is_init)`` of one step's tensordict, as the programs take them."""
+    return (step.get(keys.MEASUREMENT_Z), step.get(keys.MEASUREMENT_R), step.get(keys.MEASUREMENT_MASK),
+            step.get(keys.DT), step.get(keys.IS_INIT)[..., 0])
+
+
+def fresh_state(estimator: Estimator, n_tracks: int, dtype: torch.dtype = torch.float32, device=None) -> tuple[Tensor, ...]:
+    """Zero state of every :attr:`~Estimator.state_keys` entry for ``n_tracks`` tracks (a
+    track with ``is_init`` True ignores it)."""
+    shapes = _state_shapes(estimator, dtype)
+    return tuple(torch.zeros(n_tracks, *shape, dtype=dtype if floating else torch.bool, device=device)
+                 for shape, floating in shapes)
+
+
+def _state_shapes(estimator: Estimator, dtype) -> list[tuple[tuple[int, ...], bool]]:
+    """Each state entry's per-track shape and whether it is floating, from one eager step."""
+    z = torch.zeros(1, 1, 4, dtype=dtype)
+    R = torch.eye(4, dtype=dtype).expand(1, 1, 4, 4)
+    with torch.no_grad():
+        out = estimator.step(z, R, torch.ones(1, 1, dtype=torch.bool), torch.zeros(1, dtype=dtype),
+                             torch.ones(1, dtype=torch.bool), {})
+    return [(tuple(out[k].shape[1:]), out[k].is_floating_point()) for k in estimator.state_keys]
+
+
+class StepProgram(nn.Module):
+    """One step of ``estimator`` on plain tensors, traceable by ``torch.export``.
+
+    Args:
+        estimator: any :class:`~estimators.base.Estimator`; its parameters become the
+            program's.
+
+    Example:
+        >>> import torch
+        >>> from estimators import IMM
+        >>> from estimators.export import StepProgram, fresh_state
+        >>> program = StepProgram(IMM())
+        >>> z, R = torch.zeros(4, 1, 4), torch.eye(4).expand(4, 1, 4, 4)
+        >>> out = program(z, R, torch.ones(4, 1, dtype=torch.bool), torch.ones(4), torch.ones(4, dtype=torch.bool),
+        ...               *fresh_state(IMM(), 4))
+        >>> len(out) == len(program.output_keys)
+        True
+    """
+
+    def __init__(self, estimator: Estimator) -> None:
+        super().__init__()
+        self.estimator = estimator
+        state = list(estimator.state_keys)
+        self.output_keys = state + [k for k in estimator.out_keys if k not in state]
+
+    def forward(self, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, *state: Tensor) -> tuple[Tensor, ...]:
+        carried = dict(zip(self.estimator.state_keys, state))
+        outputs = self.estimator.step(z, R, mask, dt, is_init, carried)
+        if self.estimator.float64_fallback and z.dtype != torch.float64:
+            outputs = self._repaired(outputs, (z, R, mask, dt, is_init), carried)
+        return tuple(outputs[k] for k in self.output_keys)
+
+    def _repaired(self, outputs: dict, inputs: tuple, state: dict) -> dict:
+        """The estimator's float64 repair without data-dependent Python: ``torch.cond`` on
+        whether any track is unfactorable, the whole batch recomputed only then."""
+        estimator = self.estimator
+        bad = torch.zeros(outputs[keys.POSTERIOR_COVARIANCE].shape[:-2], dtype=torch.bool, device=inputs[0].device)
+        for key in estimator.factorable_keys:
+            bad = bad | ~linalg.is_positive_definite(outputs[key]).reshape(*bad.shape, -1).all(-1)
+        names = list(outputs)
+        widen = lambda t: t.double() if t.is_floating_point() else t
+
+        def repair(bad, *values):
+            redo = estimator.step(*(widen(t) for t in inputs), {k: widen(v) for k, v in state.items()})
+            return tuple(torch.where(bad.reshape(*bad.shape, *[1] * (v.dim() - bad.dim())), redo[k].to(v.dtype), v)
+                         for k, v in zip(names, values))
+
+        def keep(bad, *values):
+            return tuple(v.clone() for v in values)
+
+        repaired = torch.cond(bad.any(), repair, keep, (bad, *(outputs[k] for k in names)))
+        return dict(zip(names, repaired))
+
+
+class SequenceProgram(StepProgram):
+    """``steps`` steps of ``estimator`` over ``[N, T, ...]`` inputs (T fixed when traced:
+    the steps are unrolled), starting from :func:`fresh_state` or a carried state; outputs
+    ``[N, T, ...]`` in :attr:`output_keys` order, then the final state.
+
+    Example:
+        >>> import torch
+        >>> from estimators import KalmanFilter
+        >>> from estimators.export import SequenceProgram, fresh_state
+        >>> from estimators.testing import random_sequence
+        >>> seq = random_sequence(batch=3, steps=5, n_points=2)
+        >>> program = SequenceProgram(KalmanFilter())
+        >>> out = program(seq["measurement", "z"], seq["measurement", "R"], seq["measurement", "mask"], seq["dt"],
+        ...               seq["is_init"][..., 0], *fresh_state(KalmanFilter(), 3))
+        >>> out[0].shape
+        torch.Size([3, 5, 6])
+    """
+
+    def forward(self, z, R, mask, dt, is_init, *state):
+        per_step, carried = [], state
+        for t in range(z.shape[1]):
+            out = super().forward(z[:, t], R[:, t], mask[:, t], dt[:, t], is_init[:, t], *carried)
+            carried = out[:len(self.estimator.state_keys)]
+            per_step.append(out)
+        return (*(torch.stack(values, 1) for values in zip(*per_step)), *carried)
+
+
+def _example(estimator: Estimator, n_points: int, steps: int | None, dtype) -> tuple[Tensor, ...]:
+    from estimators.testing import random_sequence
+
+    seq = random_sequence(batch=_EXAMPLE_TRACKS, steps=steps or 1, n_points=n_points, dtype=dtype, seed=0)
+    inputs = step_inputs(seq) if steps else step_inputs(seq[:, 0])
+    return (*inputs, *fresh_state(estimator, _EXAMPLE_TRACKS, dtype))
+
+
+def export_step(estimator: Estimator, n_points: int = 1, dtype: torch.dtype = torch.float32) -> torch.export.ExportedProgram:
+    """``torch.export`` of :class:`StepProgram` with the number of tracks dynamic (the
+    points per step and the dtype fixed)."""
+    return _export(StepProgram(estimator), _example(estimator, n_points, None, dtype))
+
+
+def export_sequence(estimator: Estimator, steps: int, n_points: int = 1,
+                    dtype: torch.dtype = torch.float32) -> torch.export.ExportedProgram:
+    """``torch.export`` of :class:`SequenceProgram` over ``steps`` steps, tracks dynamic."""
+    return _export(SequenceProgram(estimator), _example(estimator, n_points, steps, dtype))
+
+
+def _export(program: nn.Module, example: tuple[Tensor, ...]) -> torch.export.ExportedProgram:
+    tracks = torch.export.Dim("tracks", min=2)
+    shapes = tuple({0: tracks} for _ in example)
+    shapes = (*shapes[:5], shapes[5:])  # *state is one positional entry holding a tuple
+    with torch.no_grad():
+        return torch.export.export(program.eval(), example, dynamic_shapes=shapes)

@@ -1,0 +1,448 @@
+// The kernels as PyTorch operators (namespace kalmanbench), registered with TORCH_LIBRARY:
+// every tensor is checked here (device, dtype, shape, contiguity) before a kernel sees a
+// pointer, float32/float64 is chosen here, threads come from torch's intra-op pool
+// (kb_parallel), and a C++ exception (a failed allocation included) reaches Python as a
+// RuntimeError. Their fake (meta) implementations and KalmanNet's autograd formula are
+// registered in estimators/native.py and estimators/native_kalmannet.py.
+//
+//   kalmanbench::filter_step       one Kalman filter step (one model) or IMM step
+//   kalmanbench::kalmannet         KalmanNet's recurrence over [N, T] sequences
+//   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
+//   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
+//   kalmanbench::release_training_memory, tape_shape: the training tape's pool and shape
+
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/mm.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/sum.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cstdlib>
+#include <mutex>
+#include <utility>
+#include <string>
+#include <vector>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
+#include "kernels.h"
+
+void kb_parallel(int64_t parts, void (*task)(void*, int64_t), void* context) {
+  at::parallel_for(0, parts, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t part = begin; part < end; ++part) task(context, part);
+  });
+}
+
+namespace {
+
+using at::Tensor;
+using Shape = std::vector<int64_t>;
+
+std::string shape_text(c10::IntArrayRef shape) {
+  std::string text = "[";
+  for (size_t i = 0; i < shape.size(); ++i) text += (i ? ", " : "") + std::to_string(shape[i]);
+  return text + "]";
+}
+
+// What every kernel argument must be: a contiguous CPU tensor of `dtype` and `shape`.
+const Tensor& check(const Tensor& t, const char* op, const char* name, at::ScalarType dtype, const Shape& shape) {
+  TORCH_CHECK(t.device().is_cpu(), "kalmanbench::", op, ": ", name, " must be on the CPU, got ", t.device());
+  TORCH_CHECK(t.scalar_type() == dtype, "kalmanbench::", op, ": ", name, " must be ", dtype, ", got ", t.scalar_type());
+  TORCH_CHECK(t.sizes() == c10::IntArrayRef(shape), "kalmanbench::", op, ": ", name, " must have shape ", shape_text(shape),
+              ", got ", shape_text(t.sizes()));
+  TORCH_CHECK(t.is_contiguous(), "kalmanbench::", op, ": ", name, " must be contiguous");
+  return t;
+}
+
+const void* pointer(const std::optional<Tensor>& t) { return t.has_value() ? t->data_ptr() : nullptr; }
+const uint8_t* bytes(const Tensor& t) { return static_cast<const uint8_t*>(t.data_ptr()); }
+
+at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
+  TORCH_CHECK(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, "kalmanbench::", op, ": ", name,
+              " must be float32 or float64, got ", t.scalar_type());
+  return t.scalar_type();
+}
+
+// ---- filter_step ----
+
+std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
+                                const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
+                                const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
+                                const Tensor& noise_variances, const std::optional<Tensor>& transition,
+                                const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
+                                bool fallback) {
+  constexpr const char* op = "filter_step";
+  const auto dtype = float_dtype(z, op, "z");
+  TORCH_CHECK(z.dim() == 3, "kalmanbench::filter_step: z must be [N, P, 4], got ", shape_text(z.sizes()));
+  const int64_t n = z.size(0), points = z.size(1), r = int64_t(kinds.size());
+  const bool imm = transition.has_value();
+  TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::filter_step: 1 to ", kMaxModels, " models, got ", r);
+  TORCH_CHECK(imm || r == 1, "kalmanbench::filter_step: a Kalman filter step (no transition) takes one model, got ", r);
+  TORCH_CHECK(int64_t(turn_rates.size()) == r, "kalmanbench::filter_step: ", r, " turn_rates expected, got ", turn_rates.size());
+  TORCH_CHECK(imm == initial_probabilities.has_value(), "kalmanbench::filter_step: transition and initial_probabilities go together");
+  check(z, op, "z", dtype, {n, points, 4});
+  check(R, op, "R", dtype, {n, points, 4, 4});
+  check(mask, op, "mask", at::kBool, {n, points});
+  check(dt, op, "dt", dtype, {n});
+  check(is_init, op, "is_init", at::kBool, {n});
+  check(noise_variances, op, "noise_variances", at::kDouble, {r});
+  const bool has_state = state.has_value();
+  TORCH_CHECK(has_state == covariance.has_value() && (!imm || has_state == probabilities.has_value()),
+              "kalmanbench::filter_step: the previous state comes whole (state, covariance", imm ? ", probabilities)" : ")",
+              " or not at all");
+  Shape slots = imm ? Shape{n, r} : Shape{n};
+  auto with = [](Shape shape, std::initializer_list<int64_t> tail) { shape.insert(shape.end(), tail); return shape; };
+  if (has_state) {
+    check(*state, op, "state", dtype, with(slots, {6}));
+    check(*covariance, op, "covariance", dtype, with(slots, {6, 6}));
+    if (imm) check(*probabilities, op, "probabilities", dtype, {n, r});
+  }
+  if (imm) {
+    check(*transition, op, "transition", at::kDouble, {r, r});
+    check(*initial_probabilities, op, "initial_probabilities", at::kDouble, {r});
+  }
+
+  std::vector<KbModel> models(r);
+  const double* noise = noise_variances.data_ptr<double>();
+  for (int64_t j = 0; j < r; ++j) {
+    TORCH_CHECK(kinds[j] >= kConstantVelocity && kinds[j] <= kConstantTurn, "kalmanbench::filter_step: unknown model kind ", kinds[j]);
+    models[j] = KbModel{kinds[j], turn_rates[j], noise[j]};
+  }
+  const auto options = z.options();
+  auto empty = [&](Shape shape, at::ScalarType type) { return at::empty(shape, options.dtype(type)); };
+  std::vector<Tensor> out = {empty({n, 6}, dtype),     empty({n, 6, 6}, dtype),          empty({n, 6}, dtype),
+                             empty({n, 6, 6}, dtype),  empty({n, points, 4}, dtype),     empty({n, points, 4, 4}, dtype),
+                             empty({n, points}, dtype), empty({n, points}, at::kBool)};
+  if (imm) {
+    for (auto shape : {Shape{n, r}, Shape{n, r}, Shape{n, r, 6}, Shape{n, r, 6, 6}}) out.push_back(empty(shape, dtype));
+  }
+  if (n == 0) return out;
+
+  KbStep a{};
+  a.n = n, a.points = points, a.has_state = has_state, a.fallback = fallback, a.n_models = r;
+  a.threads = at::get_num_threads();
+  a.initial_acceleration_variance = initial_acceleration_variance;
+  a.models = models.data();
+  a.transition = imm ? transition->data_ptr<double>() : nullptr;
+  a.initial_probabilities = imm ? initial_probabilities->data_ptr<double>() : nullptr;
+  a.z = z.data_ptr(), a.R = R.data_ptr(), a.dt = dt.data_ptr(), a.mask = bytes(mask), a.is_init = bytes(is_init);
+  a.prob_in = pointer(probabilities), a.state_in = pointer(state), a.cov_in = pointer(covariance);
+  a.prior_state = out[0].data_ptr(), a.prior_cov = out[1].data_ptr(), a.post_state = out[2].data_ptr();
+  a.post_cov = out[3].data_ptr(), a.residual = out[4].data_ptr(), a.innovation_cov = out[5].data_ptr();
+  a.log_likelihood = out[6].data_ptr(), a.updates = static_cast<uint8_t*>(out[7].data_ptr());
+  if (imm) a.prior_prob = out[8].data_ptr(), a.prob = out[9].data_ptr(), a.model_state = out[10].data_ptr(), a.model_cov = out[11].data_ptr();
+  const bool single = dtype == at::kFloat;
+  if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
+  else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+  return out;
+}
+
+// ---- KalmanNet ----
+
+// The network's shape, read from the weights (checked against each other).
+struct NetworkShape {
+  int64_t in_mult, fc2_hidden;
+};
+
+NetworkShape check_weights(const char* op, at::TensorList weights, at::ScalarType dtype) {
+  TORCH_CHECK(int64_t(weights.size()) == kWeights, "kalmanbench::", op, ": ", int(kWeights), " weights expected, got ", weights.size());
+  TORCH_CHECK(weights[kFc5W].dim() == 2 && weights[kFc2HiddenW].dim() == 2, "kalmanbench::", op, ": FC5's and FC2's weights must be matrices");
+  const int64_t wide = weights[kFc5W].size(0), in_mult = wide / 6, hidden = weights[kFc2HiddenW].size(0);
+  TORCH_CHECK(wide % 6 == 0 && in_mult >= 1, "kalmanbench::", op, ": FC5's output width must be a multiple of 6, got ", wide);
+  const int64_t s_in = 16 + 8 * in_mult;
+  const Shape shapes[kWeights] = {
+      {wide, 6}, {wide}, {108, wide}, {108, 36}, {108}, {108}, {wide, 6}, {wide},
+      {108, 36 + wide}, {108, 36}, {108}, {108}, {16, 36}, {16}, {8 * in_mult, 8}, {8 * in_mult},
+      {48, s_in}, {48, 16}, {48}, {48}, {hidden, 52}, {hidden}, {hidden, 24}, {24},
+      {36, 40}, {36}, {36, 72}, {36}};
+  for (int i = 0; i < kWeights; ++i) check(weights[i], op, ("weights[" + std::to_string(i) + "]").c_str(), dtype, shapes[i]);
+  return {in_mult, hidden};
+}
+
+std::vector<int64_t> tape_offsets(int64_t in_mult) {
+  std::vector<int64_t> offsets(kTapeFields + 1, 0);
+  for (int field = 0; field < kTapeFields; ++field) offsets[field + 1] = offsets[field] + kb_tape_rows(field, in_mult);
+  return offsets;
+}
+
+// Tracks padded to whole blocks of one AVX-512 register (a multiple of the narrower vectors).
+int64_t padded_tracks(int64_t n, at::ScalarType dtype) {
+  const int64_t lanes = 64 / (dtype == at::kFloat ? 4 : 8);
+  return (n + lanes - 1) / lanes * lanes;
+}
+
+// The training tape's memory (~160 MB in float32 for batch 256, T = 100, one point per step),
+// reused across batches: first-touching fresh memory costs ~0.2 ms per MB in page faults
+// (measured), a third of the backward. The tape is an ordinary tensor whose deleter hands the
+// memory back here; one idle buffer (the largest) is kept. On Linux it is asked for 2 MB
+// pages: the tape's rows lie a whole sequence apart, and fewer of a block's stores then miss
+// the TLB.
+struct TapePool {
+  static constexpr size_t kKept = 2;  // the forward's tape and the backward's deltas
+  std::mutex mutex;
+  std::vector<std::pair<void*, size_t>> idle;  // (memory, bytes), at most kKept
+
+  static TapePool& get() {
+    static TapePool pool;
+    return pool;
+  }
+  // Memory for `bytes` (the smallest idle buffer that holds it, else fresh), and its size.
+  std::pair<void*, size_t> take(size_t bytes) {
+    {
+      std::lock_guard<std::mutex> lock(mutex);
+      auto best = idle.end();
+      for (auto it = idle.begin(); it != idle.end(); ++it)
+        if (it->second >= bytes && (best == idle.end() || it->second < best->second)) best = it;
+      if (best != idle.end()) {
+        const auto buffer = *best;
+        idle.erase(best);
+        return buffer;
+      }
+    }
+    constexpr size_t huge = size_t(2) << 20;
+    const size_t rounded = (bytes + huge - 1) / huge * huge;
+    void* memory = std::aligned_alloc(huge, rounded);
+    TORCH_CHECK(memory != nullptr, "kalmanbench: cannot allocate KalmanNet's training tape (", rounded >> 20, " MiB)");
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    madvise(memory, rounded, MADV_HUGEPAGE);
+#endif
+    return {memory, rounded};
+  }
+  // Keeps the kKept largest buffers.
+  void give(void* memory, size_t bytes) {
+    std::lock_guard<std::mutex> lock(mutex);
+    idle.emplace_back(memory, bytes);
+    std::sort(idle.begin(), idle.end(), [](const auto& a, const auto& b) { return a.second > b.second; });
+    while (idle.size() > kKept) std::free(idle.back().first), idle.pop_back();
+  }
+  void release() {
+    std::lock_guard<std::mutex> lock(mutex);
+    for (auto& buffer : idle) std::free(buffer.first);
+    idle.clear();
+  }
+};
+
+Tensor tape_tensor(int64_t rows, int64_t columns, at::ScalarType dtype) {
+  const size_t bytes = size_t(rows) * size_t(columns) * (dtype == at::kFloat ? 4 : 8);
+  const auto [memory, held] = TapePool::get().take(std::max<size_t>(bytes, 1));
+  return at::from_blob(memory, {rows, columns}, [held = held](void* p) { TapePool::get().give(p, held); },
+                       at::TensorOptions().dtype(dtype));
+}
+
+// The inputs every KalmanNet operator shares, checked, into `a`.
+struct Sequence {
+  int64_t n, steps, points;
+  at::ScalarType dtype;
+};
+
+Sequence check_sequence(const char* op, KbKalmanNet& a, at::TensorList weights, const Tensor& z, const Tensor& updates,
+                        const Tensor& transition, const Tensor& is_init, const std::optional<Tensor>& state_scale) {
+  const auto dtype = float_dtype(z, op, "z");
+  TORCH_CHECK(z.dim() == 4, "kalmanbench::", op, ": z must be [N, T, P, 4], got ", shape_text(z.sizes()));
+  const int64_t n = z.size(0), steps = z.size(1), points = z.size(2);
+  const auto shape = check_weights(op, weights, dtype);
+  check(z, op, "z", dtype, {n, steps, points, 4});
+  check(updates, op, "updates", at::kBool, {n, steps, points});
+  check(transition, op, "transition", dtype, {n, steps, 6, 6});
+  check(is_init, op, "is_init", at::kBool, {n, steps});
+  if (state_scale.has_value()) check(*state_scale, op, "state_scale", dtype, {6});
+  a.n = n, a.steps = steps, a.points = points, a.threads = at::get_num_threads();
+  a.in_mult = shape.in_mult, a.fc2_hidden = shape.fc2_hidden;
+  for (int i = 0; i < kWeights; ++i) a.weights[i] = weights[i].data_ptr();
+  a.z = z.data_ptr(), a.updates = bytes(updates), a.transition = transition.data_ptr(), a.is_init = bytes(is_init);
+  a.state_scale = pointer(state_scale);
+  return {n, steps, points, dtype};
+}
+
+// The forward's inputs beyond check_sequence's, and its outputs: prior_state, the 8 states,
+// gain, residual (and with R, the implied covariances).
+std::vector<Tensor> forward(const char* op, KbKalmanNet& a, const Sequence& s, const Tensor& initial_q, const Tensor& initial_sigma,
+                            const Tensor& initial_s, const Tensor& init_state, at::TensorList state,
+                            const std::optional<Tensor>& R, const std::optional<Tensor>& init_cov) {
+  const auto [n, steps, points, dtype] = s;
+  check(initial_q, op, "initial_q", dtype, {36});
+  check(initial_sigma, op, "initial_sigma", dtype, {36});
+  check(initial_s, op, "initial_s", dtype, {16});
+  check(init_state, op, "init_state", dtype, {n, steps, 6});
+  TORCH_CHECK(state.empty() || int64_t(state.size()) == kStates, "kalmanbench::", op, ": state is empty or has ", int(kStates),
+              " tensors, got ", state.size());
+  for (size_t k = 0; k < state.size(); ++k) check(state[k], op, ("state[" + std::to_string(k) + "]").c_str(), dtype, {n, kStateSizes[k]});
+  TORCH_CHECK(R.has_value() == init_cov.has_value(), "kalmanbench::", op, ": R and init_cov go together");
+  if (R.has_value()) {
+    check(*R, op, "R", dtype, {n, steps, points, 4, 4});
+    check(*init_cov, op, "init_cov", dtype, {n, steps, 6, 6});
+  }
+  a.initial_q = initial_q.data_ptr(), a.initial_sigma = initial_sigma.data_ptr(), a.initial_s = initial_s.data_ptr();
+  a.init_state = init_state.data_ptr(), a.has_state = !state.empty();
+  for (size_t k = 0; k < state.size(); ++k) a.state_in[k] = state[k].data_ptr();
+  const auto options = init_state.options();
+  auto empty = [&](Shape shape, at::ScalarType type = at::ScalarType::Undefined) {
+    return at::empty(shape, options.dtype(type == at::ScalarType::Undefined ? dtype : type));
+  };
+  std::vector<Tensor> out = {empty({n, steps, 6})};
+  for (int k = 0; k < kStates; ++k) out.push_back(empty({n, steps, kStateSizes[k]}));
+  out.push_back(empty({n, steps, points, 6, 4}));
+  out.push_back(empty({n, steps, points, 4}));
+  a.prior_state = out[0].data_ptr();
+  for (int k = 0; k < kStates; ++k) a.state_out[k] = out[1 + k].data_ptr();
+  a.gain = out[1 + kStates].data_ptr(), a.residual = out[2 + kStates].data_ptr();
+  a.covariances = R.has_value();
+  if (a.covariances) {
+    for (auto shape : {Shape{n, steps, 6, 6}, Shape{n, steps, 6, 6}, Shape{n, steps, points, 4, 4}, Shape{n, steps, points}})
+      out.push_back(empty(shape));
+    out.push_back(empty({n, steps}, at::kBool));
+    out.push_back(empty({n, steps, points}, at::kBool));
+    a.R = R->data_ptr(), a.init_cov = init_cov->data_ptr();
+    a.prior_cov = out[11].data_ptr(), a.post_cov = out[12].data_ptr(), a.innovation_cov = out[13].data_ptr();
+    a.log_likelihood = out[14].data_ptr();
+    a.covariance_valid = static_cast<uint8_t*>(out[15].data_ptr()), a.innovation_valid = static_cast<uint8_t*>(out[16].data_ptr());
+  }
+  return out;
+}
+
+std::vector<Tensor> kalmannet(at::TensorList weights, const Tensor& initial_q, const Tensor& initial_sigma, const Tensor& initial_s,
+                              const std::optional<Tensor>& state_scale, const Tensor& z, const Tensor& updates,
+                              const Tensor& transition, const Tensor& is_init, const Tensor& init_state, at::TensorList state,
+                              const std::optional<Tensor>& R, const std::optional<Tensor>& init_cov) {
+  KbKalmanNet a{};
+  const auto s = check_sequence("kalmannet", a, weights, z, updates, transition, is_init, state_scale);
+  auto out = forward("kalmannet", a, s, initial_q, initial_sigma, initial_s, init_state, state, R, init_cov);
+  if (s.n > 0 && s.steps > 0) s.dtype == at::kFloat ? kb_kalmannet_float32(a) : kb_kalmannet_float64(a);
+  return out;
+}
+
+std::vector<Tensor> kalmannet_train(at::TensorList weights, const Tensor& initial_q, const Tensor& initial_sigma,
+                                    const Tensor& initial_s, const std::optional<Tensor>& state_scale, const Tensor& z,
+                                    const Tensor& updates, const Tensor& transition, const Tensor& is_init,
+                                    const Tensor& init_state, at::TensorList state) {
+  KbKalmanNet a{};
+  const auto s = check_sequence("kalmannet_train", a, weights, z, updates, transition, is_init, state_scale);
+  auto out = forward("kalmannet_train", a, s, initial_q, initial_sigma, initial_s, init_state, state, std::nullopt, std::nullopt);
+  const auto offsets = tape_offsets(a.in_mult);
+  a.n_pad = padded_tracks(s.n, s.dtype);
+  Tensor tape = tape_tensor(offsets[kTapeD5], s.steps * s.points * a.n_pad, s.dtype);
+  a.tape = tape.data_ptr(), a.tape_offsets = offsets.data();
+  if (s.n > 0 && s.steps > 0) s.dtype == at::kFloat ? kb_kalmannet_float32(a) : kb_kalmannet_float64(a);
+  out.push_back(tape);
+  return out;
+}
+
+// Where each weight's gradient comes from: a delta field times an input field's rows
+// (input < 0: a bias, the delta summed), or FC2's (accumulated by the kernel).
+struct GradientSource {
+  int delta, input, rows;  // rows 0: the whole field
+};
+constexpr GradientSource kFromFc2{-1, -1, 0};
+constexpr GradientSource kGradients[kWeights] = {
+    {kTapeD5, kTapeF4, 0}, {kTapeD5, -1, 0}, {kTapeDgiQ, kTapeA5, 0}, {kTapeDghQ, kTapeHq, 0}, {kTapeDgiQ, -1, 0}, {kTapeDghQ, -1, 0},
+    {kTapeD6, kTapeF3, 0}, {kTapeD6, -1, 0}, {kTapeDgiSigma, kTapeSigmaIn, 0}, {kTapeDghSigma, kTapeHsigma, 0}, {kTapeDgiSigma, -1, 0},
+    {kTapeDghSigma, -1, 0}, {kTapeD1, kTapeFc2In, 36}, {kTapeD1, -1, 0}, {kTapeD7, kTapeF12, 0}, {kTapeD7, -1, 0},
+    {kTapeDgiS, kTapeSIn, 0}, {kTapeDghS, kTapeHs, 0}, {kTapeDgiS, -1, 0}, {kTapeDghS, -1, 0}, kFromFc2, kFromFc2, kFromFc2, kFromFc2,
+    {kTapeD3, kTapeFc3In, 0}, {kTapeD3, -1, 0}, {kTapeD4, kTapeFc4In, 0}, {kTapeD4, -1, 0}};
+
+// The gradients of the 28 weights (FC2's output weight in its given, transposed layout) from
+// the forward's gain, residual and tape and the output gradients (None where zero); the
+// layers' deltas go to a second pooled buffer, so the operator mutates nothing.
+std::vector<Tensor> kalmannet_backward(at::TensorList weights, const std::optional<Tensor>& state_scale, const Tensor& z,
+                                       const Tensor& updates, const Tensor& transition, const Tensor& is_init, bool has_state,
+                                       const Tensor& gain, const Tensor& residual, const Tensor& tape,
+                                       const std::optional<Tensor>& grad_prior, const std::optional<Tensor>& grad_gain,
+                                       const std::optional<Tensor>& grad_residual,
+                                       const c10::List<std::optional<Tensor>>& grad_state) {
+  constexpr const char* op = "kalmannet_backward";
+  KbKalmanNet a{};
+  const auto s = check_sequence(op, a, weights, z, updates, transition, is_init, state_scale);
+  const auto [n, steps, points, dtype] = s;
+  const auto offsets = tape_offsets(a.in_mult);
+  a.n_pad = padded_tracks(n, dtype);
+  check(gain, op, "gain", dtype, {n, steps, points, 6, 4});
+  check(residual, op, "residual", dtype, {n, steps, points, 4});
+  const int64_t columns = steps * points * a.n_pad;
+  check(tape, op, "tape", dtype, {offsets[kTapeD5], columns});
+  const Tensor deltas = tape_tensor(offsets.back() - offsets[kTapeD5], columns, dtype);
+  a.has_state = has_state, a.gain = gain.data_ptr(), a.residual = residual.data_ptr();
+  a.tape = tape.data_ptr(), a.tape_deltas = deltas.data_ptr(), a.tape_offsets = offsets.data();
+  if (grad_prior.has_value()) a.grad_prior = check(*grad_prior, op, "grad_prior", dtype, {n, steps, 6}).data_ptr();
+  if (grad_gain.has_value()) a.grad_gain = check(*grad_gain, op, "grad_gain", dtype, {n, steps, points, 6, 4}).data_ptr();
+  if (grad_residual.has_value()) a.grad_residual = check(*grad_residual, op, "grad_residual", dtype, {n, steps, points, 4}).data_ptr();
+  TORCH_CHECK(grad_state.size() == size_t(kStates), "kalmanbench::", op, ": ", int(kStates), " state gradients (or None) expected, got ",
+              grad_state.size());
+  std::vector<Tensor> keep(kStates);  // the state gradients the kernel reads (the last measurement's gets none)
+  for (int k = 0; k < kStates; ++k) {
+    const std::optional<Tensor> g = grad_state.get(k);
+    if (g.has_value() && k != kLastZ) {
+      keep[k] = check(*g, op, ("grad_state[" + std::to_string(k) + "]").c_str(), dtype, {n, steps, kStateSizes[k]});
+      a.grad_state[k] = keep[k].data_ptr();
+    }
+  }
+  std::vector<Tensor> grads(kWeights);
+  for (int i : {kFc2HiddenW, kFc2HiddenB, kFc2OutB}) grads[i] = at::empty(weights[i].sizes(), z.options());
+  Tensor out_weight = at::empty({weights[kFc2OutWT].size(1), weights[kFc2OutWT].size(0)}, z.options());  // torch's layout
+  a.grad_fc2[0] = grads[kFc2HiddenW].data_ptr(), a.grad_fc2[1] = grads[kFc2HiddenB].data_ptr();
+  a.grad_fc2[2] = out_weight.data_ptr(), a.grad_fc2[3] = grads[kFc2OutB].data_ptr();
+  if (n == 0 || steps == 0) {
+    for (auto& g : grads) g = g.defined() ? g.zero_() : g;
+    out_weight.zero_();
+  } else {
+    dtype == at::kFloat ? kb_kalmannet_backward_float32(a) : kb_kalmannet_backward_float64(a);
+  }
+  grads[kFc2OutWT] = out_weight.t().contiguous();
+  auto field = [&](int f, int rows) {
+    rows = rows > 0 ? rows : int(offsets[f + 1] - offsets[f]);
+    return f < kTapeD5 ? tape.narrow(0, offsets[f], rows) : deltas.narrow(0, offsets[f] - offsets[kTapeD5], rows);
+  };
+  for (int i = 0; i < kWeights; ++i) {
+    const auto source = kGradients[i];
+    if (source.delta < 0) continue;
+    const Tensor delta = field(source.delta, 0);
+    if (source.input < 0) {
+      grads[i] = delta.sum(1);
+    } else {  // delta Xᵀ, the factor with fewer rows first (MKL is faster that way round, measured)
+      const Tensor input = field(source.input, source.rows);
+      grads[i] = delta.size(0) <= input.size(0) ? at::mm(delta, input.t()) : at::mm(input, delta.t()).t().contiguous();
+    }
+  }
+  return grads;
+}
+
+void release_training_memory() { TapePool::get().release(); }
+
+// The training tape's shape [rows, columns] (for the fake implementation).
+std::vector<int64_t> tape_shape(int64_t n, int64_t steps, int64_t points, int64_t in_mult, bool double_precision) {
+  return {tape_offsets(in_mult)[kTapeD5], steps * points * padded_tracks(n, double_precision ? at::kDouble : at::kFloat)};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(kalmanbench, m) {
+  m.def(
+      "filter_step(Tensor z, Tensor R, Tensor mask, Tensor dt, Tensor is_init, Tensor? probabilities, Tensor? state, "
+      "Tensor? covariance, int[] kinds, float[] turn_rates, Tensor noise_variances, Tensor? transition, "
+      "Tensor? initial_probabilities, float initial_acceleration_variance, bool fallback) -> Tensor[]");
+  m.def(
+      "kalmannet(Tensor[] weights, Tensor initial_q, Tensor initial_sigma, Tensor initial_s, Tensor? state_scale, Tensor z, "
+      "Tensor updates, Tensor transition, Tensor is_init, Tensor init_state, Tensor[] state, Tensor? R, Tensor? init_cov) "
+      "-> Tensor[]");
+  m.def(
+      "kalmannet_train(Tensor[] weights, Tensor initial_q, Tensor initial_sigma, Tensor initial_s, Tensor? state_scale, "
+      "Tensor z, Tensor updates, Tensor transition, Tensor is_init, Tensor init_state, Tensor[] state) -> Tensor[]");
+  m.def(
+      "kalmannet_backward(Tensor[] weights, Tensor? state_scale, Tensor z, Tensor updates, Tensor transition, "
+      "Tensor is_init, bool has_state, Tensor gain, Tensor residual, Tensor tape, Tensor? grad_prior, "
+      "Tensor? grad_gain, Tensor? grad_residual, Tensor?[] grad_state) -> Tensor[]");
+  m.def("release_training_memory() -> ()", &release_training_memory);
+  m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);
+}
+
+TORCH_LIBRARY_IMPL(kalmanbench, CPU, m) {
+  m.impl("filter_step", &filter_step);
+  m.impl("kalmannet", &kalmannet);
+  m.impl("kalmannet_train", &kalmannet_train);
+  m.impl("kalmannet_backward", &kalmannet_backward);
+}
