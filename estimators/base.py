@@ -133,15 +133,25 @@ class Estimator(TensorDictModuleBase):
         return inputs, carry
 
     def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
-        """The no-gradient sequence on the fused kernel's step, in plain tensors: time-major input
-        copies made once, no tensordict per step, outputs stacked once; the estimator's own
-        :meth:`native_step` decides whether it applies. None where it does not."""
+        """The no-gradient sequence on the fused kernels, in plain tensors (no tensordict per
+        step): :meth:`native_sequence` decides whether it applies. None where it does not."""
         if not self.native or type(self).native_step is Estimator.native_step or self.extra_in_keys:
             return None
-        (z, R, mask, dt, is_init), carry = self._flat_sequence(sequence, state)
-        steps = z.shape[1]
-        time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
-        per_step: dict = {k: [] for k in wanted}
+        inputs, carry = self._flat_sequence(sequence, state)
+        out = self.native_sequence(tuple(inputs), carry)
+        if out is None:
+            return None
+        batch = sequence.batch_size
+        return {k: out[k].reshape(*batch, *out[k].shape[2:]) for k in wanted}
+
+    def native_sequence(self, inputs: tuple, carry: dict) -> dict | None:
+        """The whole sequence on the kernels: ``inputs`` ``[N, T, ...]`` (``is_init [N, T]``),
+        ``carry`` the state to continue (``[N, ...]``, or empty); outputs ``[N, T, ...]``, or
+        None where the kernel does not apply. This default steps :meth:`native_step` over
+        time-major copies of the inputs; estimators with a sequence kernel override it."""
+        steps = inputs[0].shape[1]
+        time_major = [t.transpose(0, 1).contiguous() for t in inputs]
+        per_step: list = []
         for t in range(steps):
             out = self.native_step(tuple(x[t] for x in time_major), carry)
             if out is None:
@@ -149,10 +159,8 @@ class Estimator(TensorDictModuleBase):
                     raise RuntimeError(f"{type(self).__name__}: the native step stopped applying at step {t}")
                 return None
             carry = {k: out[k] for k in self.state_keys}
-            for k in wanted:
-                per_step[k].append(out[k])
-        batch = sequence.batch_size
-        return {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in per_step.items()}
+            per_step.append(out)
+        return {k: torch.stack([out[k] for out in per_step], 1) for k in per_step[0]} if per_step else None
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
         """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does

@@ -13,12 +13,12 @@ from :func:`fresh_state`.
 
 Example:
     >>> import torch
-    >>> from estimators import KalmanFilter, export
+    >>> from estimators import KalmanNet, export
     >>> from estimators.testing import random_sequence
-    >>> program = export.export_step(KalmanFilter(), n_points=2)
+    >>> knet = KalmanNet()
+    >>> program = export.export_step(knet, n_points=2)
     >>> step = random_sequence(batch=7, steps=1, n_points=2)[:, 0]
-    >>> inputs = export.step_inputs(step)
-    >>> outputs = program.module()(*inputs, *export.fresh_state(KalmanFilter(), 7))
+    >>> outputs = program.module()(*export.step_inputs(step), *export.fresh_state(knet, 7))
     >>> outputs[0].shape                                   # the posterior state of 7 tracks
     torch.Size([7, 6])
 """
@@ -90,12 +90,16 @@ class StepProgram(nn.Module):
         carried = dict(zip(self.estimator.state_keys, state))
         outputs = self.estimator.step(z, R, mask, dt, is_init, carried)
         if self.estimator.float64_fallback and z.dtype != torch.float64:
-            outputs = self._repaired(outputs, (z, R, mask, dt, is_init), carried)
+            if torch.compiler.is_compiling():  # traced: no data-dependent Python
+                outputs = self._repaired(outputs, (z, R, mask, dt, is_init), carried)
+            else:  # eager: the estimator's own repair, which redoes only the bad tracks
+                outputs = self.estimator._recompute_unfactorable((z, R, mask, dt, is_init), carried, outputs)
         return tuple(outputs[k] for k in self.output_keys)
 
     def _repaired(self, outputs: dict, inputs: tuple, state: dict) -> dict:
-        """The estimator's float64 repair without data-dependent Python: ``torch.cond`` on
-        whether any track is unfactorable, the whole batch recomputed only then."""
+        """The estimator's float64 repair as a graph: ``torch.cond`` on whether any track is
+        unfactorable, the whole batch recomputed in float64 only then (the repaired tracks
+        equal the estimator's, which recomputes only those)."""
         estimator = self.estimator
         bad = torch.zeros(outputs[keys.POSTERIOR_COVARIANCE].shape[:-2], dtype=torch.bool, device=inputs[0].device)
         for key in estimator.factorable_keys:
@@ -163,7 +167,7 @@ def export_sequence(estimator: Estimator, steps: int, n_points: int = 1,
 
 
 def _export(program: nn.Module, example: tuple[Tensor, ...]) -> torch.export.ExportedProgram:
-    tracks = torch.export.Dim("tracks", min=2)
+    tracks = torch.export.Dim("tracks", min=1)
     shapes = tuple({0: tracks} for _ in example)
     shapes = (*shapes[:5], shapes[5:])  # *state is one positional entry holding a tuple
     with torch.no_grad():

@@ -153,13 +153,21 @@ class IMM(Estimator):
         covs = [[over_models([P[d][e] for _, P in per_model]) for e in range(6)] for d in range(6)]
         return predicted, states, covs
 
-    def native_step(self, inputs, state):
+    def _kernel_serves(self, tensors) -> bool:
         parameters = [self.transition_logits, *(m.log_noise_std for m in self.models)]
-        if len(self.models) > native.MAX_MODELS or not backends.native_serves(self, [*inputs, *state.values()], list(self.models),
-                                                                              parameters):
+        return len(self.models) <= native.MAX_MODELS and backends.native_serves(self, tensors, list(self.models), parameters)
+
+    def native_step(self, inputs, state):
+        if not self._kernel_serves([*inputs, *state.values()]):
             return None
         return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
+
+    def native_sequence(self, inputs, carry):
+        if not self._kernel_serves([*inputs, *carry.values()]):
+            return None
+        return native.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
+                                   transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
         if backends.implementation(self) is not IMM or self.compile:

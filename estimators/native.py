@@ -11,6 +11,9 @@ threads across blocks), which is several times faster. ``ops.cpp`` registers the
 reads it:
 
 * ``kalmanbench::filter_step``: one KF or IMM step (:func:`run_step`);
+* ``kalmanbench::filter_sequence``: the same over whole ``[T, N]`` sequences in one call, the
+  outputs written straight into ``[T, N, ...]`` tensors (:func:`run_sequence`, what
+  ``rollout`` runs when no gradient is needed);
 * ``kalmanbench::kalmannet``, ``kalmannet_train``, ``kalmannet_backward``: KalmanNet's whole
   recurrence over a sequence, its implied covariances, and its training forward and backward
   (:mod:`estimators.native_kalmannet`, which registers the training operator's autograd
@@ -170,16 +173,24 @@ def available() -> bool:
 def _register_fakes() -> None:
     """Output shapes of every operator, for torch.compile, torch.export and opcheck."""
 
-    @torch.library.register_fake("kalmanbench::filter_step")
-    def _(z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances, transition,
-          initial_probabilities, initial_acceleration_variance, fallback):
-        n, points, r = z.shape[0], z.shape[1], len(kinds)
-        new = lambda *shape, dtype=z.dtype: z.new_empty(shape, dtype=dtype)
+    def filter_outputs(z, kinds, transition, time: tuple) -> list[Tensor]:
+        n, points, r = z.shape[len(time)], z.shape[len(time) + 1], len(kinds)
+        new = lambda *shape, dtype=z.dtype: z.new_empty((*time, *shape), dtype=dtype)
         out = [new(n, 6), new(n, 6, 6), new(n, 6), new(n, 6, 6), new(n, points, 4), new(n, points, 4, 4), new(n, points),
                new(n, points, dtype=torch.bool)]
         if transition is not None:
             out += [new(n, r), new(n, r), new(n, r, 6), new(n, r, 6, 6)]
         return out
+
+    @torch.library.register_fake("kalmanbench::filter_step")
+    def _(z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances, transition,
+          initial_probabilities, initial_acceleration_variance, fallback):
+        return filter_outputs(z, kinds, transition, ())
+
+    @torch.library.register_fake("kalmanbench::filter_sequence")
+    def _(z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances, transition,
+          initial_probabilities, initial_acceleration_variance, fallback):
+        return filter_outputs(z, kinds, transition, (z.shape[0],))
 
     from estimators import native_kalmannet
 
@@ -226,40 +237,56 @@ def run_step(
         The step's outputs keyed as the torch path's ``step``.
     """
     batch_shape, points = z.shape[:-2], z.shape[-2]
-    n, dtype, r = batch_shape.numel(), z.dtype, len(models)
-    imm = transition is not None
-    state_key = keys.IMM_PROBABILITIES if imm else keys.POSTERIOR_STATE
-    has_state = state_key in previous
+    n = batch_shape.numel()
+    inputs = (flat(z, n, points, 4), flat(R, n, points, 4, 4), flat(mask, n, points), flat(dt, n), flat(is_init, n))
+    outputs = torch.ops.kalmanbench.filter_step(*inputs, *_state_and_tables(
+        models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities))
+    return _keyed(outputs, len(models), transition is not None, lambda t, *shape: t.reshape(*batch_shape, *shape))
+
+
+def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
+                 fallback: bool, previous: dict, transition: Tensor | None = None,
+                 initial_probabilities: Tensor | None = None) -> dict:
+    """:func:`run_step` over whole sequences in one call (``kalmanbench::filter_sequence``):
+    ``z [N, T, P, 4]``, ``R [N, T, P, 4, 4]``, ``mask [N, T, P]``, ``dt`` and ``is_init
+    [N, T]``; the outputs ``[N, T, ...]`` (views of the operator's time-major outputs)."""
+    n = z.shape[0]
+    time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
+    outputs = torch.ops.kalmanbench.filter_sequence(*time_major, *_state_and_tables(
+        models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities))
+    return _keyed(outputs, len(models), transition is not None, lambda t, *shape: t.transpose(0, 1))
+
+
+def _state_and_tables(models, n: int, initial_acceleration_variance, fallback, previous, transition, initial_probabilities) -> list:
+    """The operators' arguments after the inputs: the carried state and the models' tables."""
+    imm, r = transition is not None, len(models)
+    has_state = (keys.IMM_PROBABILITIES if imm else keys.POSTERIOR_STATE) in previous
     slots = (r,) if imm else ()
     probabilities = flat(previous[keys.IMM_PROBABILITIES], n, r) if has_state and imm else None
     state = flat(previous[keys.IMM_STATE if imm else keys.POSTERIOR_STATE], n, *slots, 6) if has_state else None
     covariance = flat(previous[keys.IMM_COVARIANCE if imm else keys.POSTERIOR_COVARIANCE], n, *slots, 6, 6) if has_state else None
     as_table = lambda t: None if t is None else t.detach().to("cpu", torch.float64).contiguous()
     noise_variances = torch.stack([m.noise_std.detach() for m in models]).to("cpu", torch.float64) ** 2
-    outputs = torch.ops.kalmanbench.filter_step(
-        flat(z, n, points, 4), flat(R, n, points, 4, 4), flat(mask, n, points), flat(dt, n), flat(is_init, n),
-        probabilities, state, covariance, [model_kind(m) for m in models], [float(getattr(m, "turn_rate", 0.0)) for m in models],
-        noise_variances, as_table(transition), as_table(initial_probabilities), initial_acceleration_variance, fallback)
-    names = ["prior_state", "prior_cov", "post_state", "post_cov", "residual", "innovation_cov", "log_likelihood", "updates"]
-    out = dict(zip(names + ["prior_prob", "prob", "model_state", "model_cov"], outputs))
+    return [probabilities, state, covariance, [model_kind(m) for m in models], [float(getattr(m, "turn_rate", 0.0)) for m in models],
+            noise_variances, as_table(transition), as_table(initial_probabilities), initial_acceleration_variance, fallback]
 
-    shaped = lambda t, *shape: t.reshape(*batch_shape, *shape)
-    result = {
-        keys.PRIOR_STATE: shaped(out["prior_state"], 6),
-        keys.PRIOR_COVARIANCE: shaped(out["prior_cov"], 6, 6),
-        keys.POSTERIOR_STATE: shaped(out["post_state"], 6),
-        keys.POSTERIOR_COVARIANCE: shaped(out["post_cov"], 6, 6),
-        keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones(*batch_shape, 6, 6, dtype=torch.bool),
-        keys.INNOVATION_RESIDUAL: shaped(out["residual"], points, 4),
-        keys.INNOVATION_COVARIANCE: shaped(out["innovation_cov"], points, 4, 4),
-        keys.INNOVATION_LOG_LIKELIHOOD: shaped(out["log_likelihood"], points),
-        keys.INNOVATION_MASK: shaped(out["updates"], points),
-    }
+
+def _keyed(outputs: list, r: int, imm: bool, shaped) -> dict:
+    """The operators' outputs under the schema's keys; ``shaped(t, *event_shape)`` gives each
+    its batch shape."""
+    names = [keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_RESIDUAL,
+             keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD, keys.INNOVATION_MASK]
     if imm:
-        result.update({
-            keys.IMM_PRIOR_PROBABILITIES: shaped(out["prior_prob"], r),
-            keys.IMM_PROBABILITIES: shaped(out["prob"], r),
-            keys.IMM_STATE: shaped(out["model_state"], r, 6),
-            keys.IMM_COVARIANCE: shaped(out["model_cov"], r, 6, 6),
-        })
+        names += [keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE]
+    events = {keys.PRIOR_STATE: 1, keys.POSTERIOR_STATE: 1, keys.PRIOR_COVARIANCE: 2, keys.POSTERIOR_COVARIANCE: 2,
+              keys.INNOVATION_RESIDUAL: 2, keys.INNOVATION_COVARIANCE: 3, keys.INNOVATION_LOG_LIKELIHOOD: 1,
+              keys.INNOVATION_MASK: 1, keys.IMM_PRIOR_PROBABILITIES: 1, keys.IMM_PROBABILITIES: 1, keys.IMM_STATE: 2,
+              keys.IMM_COVARIANCE: 3}
+    result = {}
+    for name, tensor in zip(names, outputs):
+        event = events[name]
+        result[name] = shaped(tensor, *tensor.shape[tensor.dim() - event:])
+    posterior = result[keys.POSTERIOR_COVARIANCE]
+    # Every entry of a Kalman filter's covariance is known: one broadcast flag, no memory.
+    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(posterior.shape)
     return result

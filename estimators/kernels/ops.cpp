@@ -6,6 +6,7 @@
 // registered in estimators/native.py and estimators/native_kalmannet.py.
 //
 //   kalmanbench::filter_step       one Kalman filter step (one model) or IMM step
+//   kalmanbench::filter_sequence   the same over [T, N] time-major sequences, in one call
 //   kalmanbench::kalmannet         KalmanNet's recurrence over [N, T] sequences
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
@@ -22,7 +23,9 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <functional>
 #include <mutex>
+#include <numeric>
 #include <utility>
 #include <string>
 #include <vector>
@@ -69,35 +72,41 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
   return t.scalar_type();
 }
 
-// ---- filter_step ----
+// ---- filter_step, filter_sequence ----
 
-std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
-                                const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
-                                const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
-                                const Tensor& noise_variances, const std::optional<Tensor>& transition,
-                                const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
-                                bool fallback) {
-  constexpr const char* op = "filter_step";
+// One KF or IMM step over every track, or (`steps` > 0) a whole sequence: then the inputs and
+// outputs are time-major, [T, N, ...], so that step t's slice of each is contiguous and the
+// step kernel runs on it unchanged, its state read from step t - 1's outputs.
+std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
+                           const Tensor& is_init, const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
+                           const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
+                           const Tensor& noise_variances, const std::optional<Tensor>& transition,
+                           const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
+                           bool fallback) {
+  const bool sequence = steps > 0;
+  const int64_t lead = sequence ? 1 : 0;
   const auto dtype = float_dtype(z, op, "z");
-  TORCH_CHECK(z.dim() == 3, "kalmanbench::filter_step: z must be [N, P, 4], got ", shape_text(z.sizes()));
-  const int64_t n = z.size(0), points = z.size(1), r = int64_t(kinds.size());
+  TORCH_CHECK(z.dim() == 3 + lead, "kalmanbench::", op, ": z must be ", sequence ? "[T, N, P, 4]" : "[N, P, 4]", ", got ",
+              shape_text(z.sizes()));
+  const int64_t n = z.size(lead), points = z.size(lead + 1), r = int64_t(kinds.size());
   const bool imm = transition.has_value();
-  TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::filter_step: 1 to ", kMaxModels, " models, got ", r);
-  TORCH_CHECK(imm || r == 1, "kalmanbench::filter_step: a Kalman filter step (no transition) takes one model, got ", r);
-  TORCH_CHECK(int64_t(turn_rates.size()) == r, "kalmanbench::filter_step: ", r, " turn_rates expected, got ", turn_rates.size());
-  TORCH_CHECK(imm == initial_probabilities.has_value(), "kalmanbench::filter_step: transition and initial_probabilities go together");
-  check(z, op, "z", dtype, {n, points, 4});
-  check(R, op, "R", dtype, {n, points, 4, 4});
-  check(mask, op, "mask", at::kBool, {n, points});
-  check(dt, op, "dt", dtype, {n});
-  check(is_init, op, "is_init", at::kBool, {n});
+  TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::", op, ": 1 to ", kMaxModels, " models, got ", r);
+  TORCH_CHECK(imm || r == 1, "kalmanbench::", op, ": a Kalman filter (no transition) takes one model, got ", r);
+  TORCH_CHECK(int64_t(turn_rates.size()) == r, "kalmanbench::", op, ": ", r, " turn_rates expected, got ", turn_rates.size());
+  TORCH_CHECK(imm == initial_probabilities.has_value(), "kalmanbench::", op, ": transition and initial_probabilities go together");
+  const Shape time = sequence ? Shape{steps} : Shape{};
+  auto with = [](Shape shape, std::initializer_list<int64_t> tail) { shape.insert(shape.end(), tail); return shape; };
+  check(z, op, "z", dtype, with(time, {n, points, 4}));
+  check(R, op, "R", dtype, with(time, {n, points, 4, 4}));
+  check(mask, op, "mask", at::kBool, with(time, {n, points}));
+  check(dt, op, "dt", dtype, with(time, {n}));
+  check(is_init, op, "is_init", at::kBool, with(time, {n}));
   check(noise_variances, op, "noise_variances", at::kDouble, {r});
   const bool has_state = state.has_value();
   TORCH_CHECK(has_state == covariance.has_value() && (!imm || has_state == probabilities.has_value()),
-              "kalmanbench::filter_step: the previous state comes whole (state, covariance", imm ? ", probabilities)" : ")",
+              "kalmanbench::", op, ": the previous state comes whole (state, covariance", imm ? ", probabilities)" : ")",
               " or not at all");
-  Shape slots = imm ? Shape{n, r} : Shape{n};
-  auto with = [](Shape shape, std::initializer_list<int64_t> tail) { shape.insert(shape.end(), tail); return shape; };
+  const Shape slots = imm ? Shape{n, r} : Shape{n};
   if (has_state) {
     check(*state, op, "state", dtype, with(slots, {6}));
     check(*covariance, op, "covariance", dtype, with(slots, {6, 6}));
@@ -111,36 +120,89 @@ std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& 
   std::vector<KbModel> models(r);
   const double* noise = noise_variances.data_ptr<double>();
   for (int64_t j = 0; j < r; ++j) {
-    TORCH_CHECK(kinds[j] >= kConstantVelocity && kinds[j] <= kConstantTurn, "kalmanbench::filter_step: unknown model kind ", kinds[j]);
+    TORCH_CHECK(kinds[j] >= kConstantVelocity && kinds[j] <= kConstantTurn, "kalmanbench::", op, ": unknown model kind ", kinds[j]);
     models[j] = KbModel{kinds[j], turn_rates[j], noise[j]};
   }
+  // Outputs, and each one's elements per step (for step t's slice).
   const auto options = z.options();
-  auto empty = [&](Shape shape, at::ScalarType type) { return at::empty(shape, options.dtype(type)); };
-  std::vector<Tensor> out = {empty({n, 6}, dtype),     empty({n, 6, 6}, dtype),          empty({n, 6}, dtype),
-                             empty({n, 6, 6}, dtype),  empty({n, points, 4}, dtype),     empty({n, points, 4, 4}, dtype),
-                             empty({n, points}, dtype), empty({n, points}, at::kBool)};
-  if (imm) {
-    for (auto shape : {Shape{n, r}, Shape{n, r}, Shape{n, r, 6}, Shape{n, r, 6, 6}}) out.push_back(empty(shape, dtype));
-  }
+  std::vector<Tensor> out;
+  std::vector<int64_t> per_step;
+  auto add = [&](const Shape& shape, at::ScalarType type = at::ScalarType::Undefined) {
+    Shape full = time;
+    full.insert(full.end(), shape.begin(), shape.end());
+    out.push_back(at::empty(full, options.dtype(type == at::ScalarType::Undefined ? dtype : type)));
+    per_step.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
+  };
+  add({n, 6}), add({n, 6, 6}), add({n, 6}), add({n, 6, 6}), add({n, points, 4}), add({n, points, 4, 4}), add({n, points});
+  add({n, points}, at::kBool);
+  if (imm) add({n, r}), add({n, r}), add({n, r, 6}), add({n, r, 6, 6});
   if (n == 0) return out;
 
-  KbStep a{};
-  a.n = n, a.points = points, a.has_state = has_state, a.fallback = fallback, a.n_models = r;
-  a.threads = at::get_num_threads();
-  a.initial_acceleration_variance = initial_acceleration_variance;
-  a.models = models.data();
-  a.transition = imm ? transition->data_ptr<double>() : nullptr;
-  a.initial_probabilities = imm ? initial_probabilities->data_ptr<double>() : nullptr;
-  a.z = z.data_ptr(), a.R = R.data_ptr(), a.dt = dt.data_ptr(), a.mask = bytes(mask), a.is_init = bytes(is_init);
-  a.prob_in = pointer(probabilities), a.state_in = pointer(state), a.cov_in = pointer(covariance);
-  a.prior_state = out[0].data_ptr(), a.prior_cov = out[1].data_ptr(), a.post_state = out[2].data_ptr();
-  a.post_cov = out[3].data_ptr(), a.residual = out[4].data_ptr(), a.innovation_cov = out[5].data_ptr();
-  a.log_likelihood = out[6].data_ptr(), a.updates = static_cast<uint8_t*>(out[7].data_ptr());
-  if (imm) a.prior_prob = out[8].data_ptr(), a.prob = out[9].data_ptr(), a.model_state = out[10].data_ptr(), a.model_cov = out[11].data_ptr();
+  const size_t item = dtype == at::kFloat ? 4 : 8;
+  auto at_step = [&](const Tensor& t, int64_t step, int64_t count, size_t size) {
+    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(step) * size_t(count) * size);
+  };
+  enum { kPriorState, kPriorCov, kPostState, kPostCov, kResidual, kInnovationCov, kLogLikelihood, kUpdates, kPriorProb, kProb,
+         kModelState, kModelCov };
   const bool single = dtype == at::kFloat;
-  if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
-  else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+  for (int64_t t = 0; t < std::max<int64_t>(steps, 1); ++t) {
+    KbStep a{};
+    a.n = n, a.points = points, a.has_state = has_state || t > 0, a.fallback = fallback, a.n_models = r;
+    a.threads = at::get_num_threads();
+    a.initial_acceleration_variance = initial_acceleration_variance;
+    a.models = models.data();
+    a.transition = imm ? transition->data_ptr<double>() : nullptr;
+    a.initial_probabilities = imm ? initial_probabilities->data_ptr<double>() : nullptr;
+    a.z = at_step(z, t, n * points * 4, item), a.R = at_step(R, t, n * points * 16, item), a.dt = at_step(dt, t, n, item);
+    a.mask = static_cast<const uint8_t*>(at_step(mask, t, n * points, 1));
+    a.is_init = static_cast<const uint8_t*>(at_step(is_init, t, n, 1));
+    if (t == 0) {
+      a.prob_in = pointer(probabilities), a.state_in = pointer(state), a.cov_in = pointer(covariance);
+    } else {  // the previous step's outputs
+      const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
+      a.state_in = at_step(out[state_out], t - 1, per_step[state_out], item);
+      a.cov_in = at_step(out[cov_out], t - 1, per_step[cov_out], item);
+      if (imm) a.prob_in = at_step(out[kProb], t - 1, per_step[kProb], item);
+    }
+    void* slice[12];
+    for (size_t k = 0; k < out.size(); ++k) slice[k] = at_step(out[k], t, per_step[k], k == kUpdates ? 1 : item);
+    a.prior_state = slice[kPriorState], a.prior_cov = slice[kPriorCov], a.post_state = slice[kPostState];
+    a.post_cov = slice[kPostCov], a.residual = slice[kResidual], a.innovation_cov = slice[kInnovationCov];
+    a.log_likelihood = slice[kLogLikelihood], a.updates = static_cast<uint8_t*>(slice[kUpdates]);
+    if (imm) a.prior_prob = slice[kPriorProb], a.prob = slice[kProb], a.model_state = slice[kModelState], a.model_cov = slice[kModelCov];
+    if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
+    else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+  }
   return out;
+}
+
+std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
+                                const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
+                                const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
+                                const Tensor& noise_variances, const std::optional<Tensor>& transition,
+                                const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
+                                bool fallback) {
+  return filter("filter_step", 0, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances,
+                transition, initial_probabilities, initial_acceleration_variance, fallback);
+}
+
+std::vector<Tensor> filter_sequence(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
+                                    const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
+                                    const std::optional<Tensor>& covariance, c10::IntArrayRef kinds,
+                                    c10::ArrayRef<double> turn_rates, const Tensor& noise_variances,
+                                    const std::optional<Tensor>& transition, const std::optional<Tensor>& initial_probabilities,
+                                    double initial_acceleration_variance, bool fallback) {
+  TORCH_CHECK(z.dim() == 4, "kalmanbench::filter_sequence: z must be [T, N, P, 4], got ", shape_text(z.sizes()));
+  if (z.size(0) == 0) {  // no steps: empty outputs of the sequence's shapes
+    auto out = filter("filter_sequence", 1, z.new_empty({1, z.size(1), z.size(2), 4}), R.new_empty({1, z.size(1), z.size(2), 4, 4}),
+                      mask.new_zeros({1, z.size(1), z.size(2)}), dt.new_ones({1, z.size(1)}), is_init.new_ones({1, z.size(1)}),
+                      std::nullopt, std::nullopt, std::nullopt, kinds, turn_rates, noise_variances, transition, initial_probabilities,
+                      initial_acceleration_variance, fallback);
+    for (auto& t : out) t = t.narrow(0, 0, 0);
+    return out;
+  }
+  return filter("filter_sequence", z.size(0), z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates,
+                noise_variances, transition, initial_probabilities, initial_acceleration_variance, fallback);
 }
 
 // ---- KalmanNet ----
@@ -426,6 +488,10 @@ TORCH_LIBRARY(kalmanbench, m) {
       "Tensor? covariance, int[] kinds, float[] turn_rates, Tensor noise_variances, Tensor? transition, "
       "Tensor? initial_probabilities, float initial_acceleration_variance, bool fallback) -> Tensor[]");
   m.def(
+      "filter_sequence(Tensor z, Tensor R, Tensor mask, Tensor dt, Tensor is_init, Tensor? probabilities, Tensor? state, "
+      "Tensor? covariance, int[] kinds, float[] turn_rates, Tensor noise_variances, Tensor? transition, "
+      "Tensor? initial_probabilities, float initial_acceleration_variance, bool fallback) -> Tensor[]");
+  m.def(
       "kalmannet(Tensor[] weights, Tensor initial_q, Tensor initial_sigma, Tensor initial_s, Tensor? state_scale, Tensor z, "
       "Tensor updates, Tensor transition, Tensor is_init, Tensor init_state, Tensor[] state, Tensor? R, Tensor? init_cov) "
       "-> Tensor[]");
@@ -442,6 +508,7 @@ TORCH_LIBRARY(kalmanbench, m) {
 
 TORCH_LIBRARY_IMPL(kalmanbench, CPU, m) {
   m.impl("filter_step", &filter_step);
+  m.impl("filter_sequence", &filter_sequence);
   m.impl("kalmannet", &kalmannet);
   m.impl("kalmannet_train", &kalmannet_train);
   m.impl("kalmannet_backward", &kalmannet_backward);

@@ -1,22 +1,34 @@
 """torch.export of every estimator's step and sequence: default arguments, a dynamic number of
 tracks, and the exported program equal to the eager estimator."""
 
+from functools import lru_cache
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, ConstantAcceleration, KalmanFilter, KalmanNet, export, keys, rollout
+from estimators import IMM, KalmanFilter, KalmanNet, export, keys, rollout
+from estimators.linalg import is_positive_definite
 from estimators.testing import random_sequence
 
 ESTIMATORS = {"KalmanFilter": KalmanFilter, "IMM": IMM, "KalmanNet": KalmanNet}
 N_POINTS = 2
+# Tracing the reference step's unrolled entries takes ~30 s for the KF and ~55 s for the IMM
+# on two cores; KalmanNet's takes 3 s. The IMM's export runs with the slow tests.
+SLOW = pytest.mark.slow
 
 
-@pytest.fixture(scope="module", params=list(ESTIMATORS), ids=list(ESTIMATORS))
-def exported_step(request):
+@lru_cache(maxsize=None)
+def _exported(name: str, n_points: int = N_POINTS):
     torch.manual_seed(0)
-    estimator = ESTIMATORS[request.param]()  # the default constructor arguments
-    return estimator, export.export_step(estimator, n_points=N_POINTS)
+    estimator = ESTIMATORS[name]()  # the default constructor arguments
+    return estimator, export.export_step(estimator, n_points=n_points)
+
+
+@pytest.fixture(scope="module", params=["KalmanFilter", "KalmanNet", pytest.param("IMM", marks=SLOW)])
+def exported_step(request):
+    return _exported(request.param)
 
 
 def _eager_step(estimator, step, state: tuple):
@@ -33,7 +45,7 @@ def _eager_step(estimator, step, state: tuple):
         estimator.native = True
 
 
-@pytest.mark.parametrize("tracks", [2, 11, 300])
+@pytest.mark.parametrize("tracks", [1, 11, 300])
 def test_exported_step_equals_eager_for_any_number_of_tracks(exported_step, tracks):
     estimator, program = exported_step
     seq = random_sequence(batch=tracks, steps=2, n_points=N_POINTS, seed=tracks)
@@ -58,7 +70,7 @@ def test_exported_program_has_no_validation_or_python_branches_on_data(exported_
     seq = random_sequence(batch=4, steps=1, n_points=N_POINTS, seed=1)[:, 0]
     z, R, mask, dt, is_init = export.step_inputs(seq)
     out = program.module()(z, R, mask, torch.full_like(dt, -1.0), is_init, *export.fresh_state(estimator, 4))
-    assert out[0].shape == (4, 6)
+    assert out[export.StepProgram(estimator).output_keys.index(keys.POSTERIOR_STATE)].shape == (4, 6)
     with pytest.raises(ValueError, match="dt"):
         seq[keys.DT] = torch.full_like(dt, -1.0)
         seq[keys.IS_INIT] = torch.zeros_like(seq[keys.IS_INIT])
@@ -66,34 +78,53 @@ def test_exported_program_has_no_validation_or_python_branches_on_data(exported_
         estimator(seq)
 
 
-def test_exported_float32_step_repairs_unfactorable_tracks_as_eager_does():
-    """The float64 repair is in the graph (a torch.cond): the case of the kernel's fallback test,
-    a diffuse correlated prior meeting precise correlated points."""
-    g = torch.Generator().manual_seed(0)
-    batch = 400
-    A, B = torch.randn(batch, 2, 4, 4, generator=g), torch.randn(batch, 6, 6, generator=g)
-    R = 10 ** (-8 + 4 * torch.rand(batch, 1, 1, 1, generator=g)) * (A @ A.mT + 0.01 * torch.eye(4))
-    step = TensorDict({
-        keys.MEASUREMENT_Z: 1e-3 * torch.randn(batch, 2, 4, generator=g), keys.MEASUREMENT_R: R,
-        keys.MEASUREMENT_MASK: torch.ones(batch, 2, dtype=torch.bool), keys.DT: torch.full((batch,), 0.07),
-        keys.IS_INIT: torch.zeros(batch, 1, dtype=torch.bool)}, batch_size=[batch])
-    state = (torch.zeros(batch, 6), 1e4 * (B @ B.mT / 6 + 1e-3 * torch.eye(6)))
-    kf = KalmanFilter(motion=ConstantAcceleration(), native=False)
-    program = export.export_step(kf, n_points=2)
-    out = dict(zip(export.StepProgram(kf).output_keys, program.module()(*export.step_inputs(step), *state)))
-    unrepaired = KalmanFilter(float64_fallback=False, native=False)
+def _recorded_window() -> TensorDict:
+    """A converted window (3 points sharing a radial-only velocity) on which the IMM's float32
+    CA-model covariance turned indefinite: the float64 repair is needed (tests/estimators/test_stress.py)."""
+    stored = torch.load(Path(__file__).parent / "data" / "imm_float32_window.pt")
+    window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[1, 3])
+    return torch.cat([window, window], 0)  # two tracks
+
+
+def _program_rollout(run, estimator, window) -> dict:
+    state, per_step = export.fresh_state(estimator, window.shape[0]), []
+    for t in range(window.shape[1]):
+        out = run(*export.step_inputs(window[:, t]), *state)
+        state = out[:len(estimator.state_keys)]
+        per_step.append(dict(zip(export.StepProgram(estimator).output_keys, out)))
+    return {k: torch.stack([step[k] for step in per_step], 1) for k in per_step[0]}
+
+
+def test_the_programs_float64_repair_equals_the_estimators():
+    """Traced, the float64 repair is a torch.cond (no data-dependent Python): on the recorded
+    window it gives what the estimator's own repair gives (run here as the graph would,
+    through torch.compile's eager backend)."""
+    imm, window = IMM(native=False), _recorded_window()
     with torch.no_grad():
-        eager = kf(step.clone().update(dict(zip(kf.state_keys, state))))
-        broken = unrepaired(step.clone().update(dict(zip(kf.state_keys, state))))
-    from estimators.linalg import is_positive_definite
+        program = _program_rollout(torch.compile(export.StepProgram(imm), backend="eager", fullgraph=True), imm, window)
+        eager = rollout(imm, window)
+        unrepaired = rollout(IMM(native=False, float64_fallback=False), window)
+    assert not is_positive_definite(unrepaired[keys.IMM_COVARIANCE]).all()  # the case is real
+    assert is_positive_definite(program[keys.IMM_COVARIANCE]).all()
+    for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.IMM_COVARIANCE):
+        torch.testing.assert_close(program[key], eager[key], rtol=1e-6, atol=1e-6)
+    _, kf_program = _exported("KalmanFilter")
+    assert any("cond" in str(node.target) for node in kf_program.graph.nodes), "the repair is not in the graph"
 
-    assert (~is_positive_definite(broken[keys.POSTERIOR_COVARIANCE])).sum() > 0  # the case is real
-    torch.testing.assert_close(out[keys.POSTERIOR_COVARIANCE], eager[keys.POSTERIOR_COVARIANCE], rtol=1e-6, atol=1e-9)
-    assert is_positive_definite(out[keys.POSTERIOR_COVARIANCE]).all()
+
+@SLOW
+def test_the_exported_imm_repairs_the_recorded_window():
+    imm, window = IMM(), _recorded_window()
+    _, program = _exported("IMM", n_points=window[keys.MEASUREMENT_Z].shape[-2])
+    imm.native = False
+    with torch.no_grad():
+        exported = _program_rollout(program.module(), imm, window)
+        eager = rollout(imm, window)
+    for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.IMM_COVARIANCE):
+        torch.testing.assert_close(exported[key], eager[key], rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["KalmanNet", pytest.param("KalmanFilter", marks=pytest.mark.slow),
-                                  pytest.param("IMM", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["KalmanNet", pytest.param("KalmanFilter", marks=SLOW), pytest.param("IMM", marks=SLOW)])
 def test_exported_sequence_equals_rollout(name):
     torch.manual_seed(0)
     estimator = ESTIMATORS[name]()

@@ -56,12 +56,13 @@ def test_native_equals_torch_on_every_output(name, dtype):
             assert torch.equal(fused[key], reference[key]), key
 
 
-def _count_calls(monkeypatch, name: str, module=native) -> list:
-    calls = []
+def _count_calls(monkeypatch, name: str, module=native, calls=None, steps=lambda *args: 1) -> list:
+    """Records ``steps(*args)`` entries per call of ``module.name``."""
+    calls = [] if calls is None else calls
     original = getattr(module, name)
 
     def counting(*args, **kwargs):
-        calls.append(1)
+        calls.extend([1] * steps(*args))
         return original(*args, **kwargs)
 
     monkeypatch.setattr(module, name, counting)
@@ -70,7 +71,9 @@ def _count_calls(monkeypatch, name: str, module=native) -> list:
 
 @pytest.fixture
 def spy(monkeypatch):
-    return _count_calls(monkeypatch, "run_step")
+    """Kernel steps run: one per run_step call, T per run_sequence call (z is [N, T, P, 4])."""
+    calls = _count_calls(monkeypatch, "run_step")
+    return _count_calls(monkeypatch, "run_sequence", calls=calls, steps=lambda models, z, *rest: z.shape[1])
 
 
 @pytest.fixture
@@ -108,9 +111,9 @@ class _LoggingKalmanFilter(KalmanFilter):
 
     calls = 0
 
-    def native_step(self, inputs, state):
+    def native_sequence(self, inputs, carry):
         self.calls += 1
-        return super().native_step(inputs, state)
+        return super().native_sequence(inputs, carry)
 
 
 class _ScaledStepKalmanFilter(KalmanFilter):
@@ -125,7 +128,7 @@ def test_backend_is_chosen_by_the_registry_and_a_subclass_can_join(spy):
     logging, scaled = _LoggingKalmanFilter(), _ScaledStepKalmanFilter()
     with torch.no_grad():
         rollout(logging, seq)
-        assert len(spy) == 3 and logging.calls == 3  # its own forward ran, on the kernel
+        assert len(spy) == 3 and logging.calls == 1  # its own method ran, on the kernel
         assert backends.implementation(scaled) is None  # an overridden equation: the reference
         rollout(scaled, seq)
         assert len(spy) == 3

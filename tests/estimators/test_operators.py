@@ -14,9 +14,9 @@ pytestmark = pytest.mark.skipif(native.compiler() is None or not native.availabl
 ops = torch.ops.kalmanbench  # loaded by native.available()
 
 
-def _step_arguments(imm: bool, dtype=torch.float64, n=5, points=2, carried=True):
+def _step_arguments(imm: bool, dtype=torch.float64, n=5, points=2, carried=True, seed=1):
     """filter_step's arguments for ``n`` tracks: a KF (one CA model) or a three-model IMM."""
-    g = torch.Generator().manual_seed(1)
+    g = torch.Generator().manual_seed(seed)
     r = 3 if imm else 1
     A = torch.randn(n, points, 4, 4, generator=g, dtype=dtype)
     B = torch.randn(n, *((r,) if imm else ()), 6, 6, generator=g, dtype=dtype)
@@ -49,6 +49,22 @@ def _kalmannet_arguments(train: bool, carried: bool, dtype=torch.float64, n=3, s
 @pytest.mark.parametrize("imm", [False, True], ids=["kf", "imm"])
 def test_filter_step_passes_opcheck(imm, carried):
     torch.library.opcheck(ops.filter_step, _step_arguments(imm, carried=carried))
+
+
+@pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
+@pytest.mark.parametrize("imm", [False, True], ids=["kf", "imm"])
+def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried):
+    steps = [_step_arguments(imm, carried=carried, seed=seed) for seed in range(3)]
+    inputs = [torch.stack([step[i] for step in steps]) for i in range(5)]  # time-major [T, N, ...]
+    rest = list(steps[0][5:])
+    torch.library.opcheck(ops.filter_sequence, (*inputs, *rest))
+    sequence = ops.filter_sequence(*inputs, *rest)
+    state = rest[:3]
+    for t, step in enumerate(steps):
+        out = ops.filter_step(*step[:5], *state, *rest[3:])
+        for whole, one in zip(sequence, out):
+            torch.testing.assert_close(whole[t], one, rtol=0, atol=0)
+        state = [out[9], out[10], out[11]] if imm else [None, out[2], out[3]]
 
 
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
@@ -183,12 +199,13 @@ def test_kernel_threads_come_from_torch(monkeypatch):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_estimators_run_under_torch_compile_and_equal_eager():
+@pytest.mark.slow  # inductor compiles the unrolled step's thousands of operations: 35-75 s cold
+@pytest.mark.parametrize("make", [lambda **kw: KalmanFilter(**kw).double(), lambda **kw: IMM(**kw).double()], ids=["kf", "imm"])
+def test_estimators_run_under_torch_compile_and_equal_eager(make):
     """compile=True traces the reference (the kernels step aside while compiling)."""
-    seq = random_sequence(batch=4, steps=6, n_points=2, dtype=torch.float64)
-    for make in (lambda **kw: KalmanFilter(**kw).double(), lambda **kw: IMM(**kw).double()):
-        with torch.no_grad():
-            eager = rollout(make(native=False), seq)
-            compiled = rollout(make(compile=True, native=False), seq)
-        for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE):
-            torch.testing.assert_close(compiled[key], eager[key], rtol=1e-9, atol=1e-9)
+    seq = random_sequence(batch=4, steps=3, n_points=2, dtype=torch.float64)
+    with torch.no_grad():
+        eager = rollout(make(native=False), seq)
+        compiled = rollout(make(compile=True, native=False), seq)
+    for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-9, atol=1e-9)
