@@ -8,8 +8,9 @@ runs it through torch.compile).
 Each configuration runs in a fresh subprocess so that its peak resident memory is its own.
 Tracks are filtered scan by scan (one ``forward`` per step, state carried, outputs not
 kept), as a tracking pipeline runs them; the peers' loops keep nothing either. Beside it, in
-the same process, ``rollout`` over the whole ``[N, T]`` sequence with every output kept: the
-path of ``kalmanbench test``, ``predict`` and ``study``.
+the same process, ``rollout`` over the whole ``[N, T]`` sequence with every output kept (the
+path of ``kalmanbench test``, ``predict`` and ``study``), and with ``out_keys`` the state
+only (what a tracker keeps); both run on the ``filter_sequence`` operator.
 filterpy loops over tracks in Python, so its rate does not depend on N: it is measured on a
 subset of the same tracks and quoted per track-step.
 
@@ -35,7 +36,7 @@ import torch
 
 STEPS = 100
 N_POINTS = 1  # one 4-D point per step, the peers' setting (docs/design.md "Speed")
-ROLLOUT_MEMORY = 4 << 30  # bytes the kept outputs of a rollout may take
+ROLLOUT_MEMORY = 8 << 30  # bytes the kept outputs of a rollout may take (24 GB machines)
 
 
 def make_estimator(name: str, dtype: torch.dtype, compile: bool, native: bool):
@@ -76,23 +77,28 @@ def run_ours(name: str, impl: str, n_tracks: int, dtype_name: str, repeats: int,
     from estimators import rollout
 
     # rollout keeps every output of every step (about 110 numbers a track-step for the KF, 290
-    # for the IMM, twice while they are stacked): measured where that fits in ROLLOUT_MEMORY.
-    kept = (110 if name == "kf" else 290) * 2 * n_tracks * STEPS * torch.finfo(dtype).bits // 8
-    sequence = torch.stack(steps, 1) if kept <= ROLLOUT_MEMORY else None  # [N, T] for rollout, the same data
+    # for the IMM), or with out_keys only the state a tracker carries (42 and 172): each is
+    # measured where it fits in ROLLOUT_MEMORY, beside a copy of the inputs.
+    numbers = {"all": 110 if name == "kf" else 290, "state": 42 if name == "kf" else 172}
+    fits = {what: (count + 25) * n_tracks * STEPS * torch.finfo(dtype).bits // 8 <= ROLLOUT_MEMORY for what, count in numbers.items()}
+    sequence = torch.stack(steps, 1) if any(fits.values()) else None  # [N, T] for rollout, the same data
+    out_keys = {"all": None, "state": list(estimator.state_keys)}
     with torch.no_grad():
         scan_by_scan(estimator, steps[:3])  # warm-up (and, with --compile, the compilation)
         if sequence is not None:
             rollout(estimator, sequence[:, :3])
-        times, rollout_times = [], []
+        times, rollout_times = [], {"all": [], "state": []}
         for _ in range(repeats):
             start = time.perf_counter()
             scan_by_scan(estimator, steps)
             times.append(time.perf_counter() - start)
-            if sequence is not None:
-                start = time.perf_counter()
-                rollout(estimator, sequence)
-                rollout_times.append(time.perf_counter() - start)
-    best, best_rollout = min(times), min(rollout_times, default=float("nan"))
+            for what in ("all", "state"):
+                if fits[what]:
+                    start = time.perf_counter()
+                    rollout(estimator, sequence, out_keys=out_keys[what])
+                    rollout_times[what].append(time.perf_counter() - start)
+    best = min(times)
+    best_rollout, best_state = (min(rollout_times[what], default=float("nan")) for what in ("all", "state"))
     return {
         "impl": impl,
         "filter": name,
@@ -102,6 +108,8 @@ def run_ours(name: str, impl: str, n_tracks: int, dtype_name: str, repeats: int,
         "track_steps_per_s": n_tracks * STEPS / best,
         "rollout_track_steps_per_s": n_tracks * STEPS / best_rollout,
         "rollout_vs_scan_by_scan": best / best_rollout,
+        "rollout_state_track_steps_per_s": n_tracks * STEPS / best_state,
+        "rollout_state_vs_scan_by_scan": best / best_state,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -186,7 +194,7 @@ def main() -> None:
     results = []
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
     print(f"{'filter':6} {'impl':14} {'dtype':8} {'N':>7} {'track-steps/s':>14} {'x filterpy':>11} {'peak RSS MB':>12} "
-          f"{'rollout':>14} {'x scan-by-scan':>15}")
+          f"{'rollout':>14} {'x scan-by-scan':>15} {'rollout state':>14} {'x scan-by-scan':>15}")
     for name in args.filters:
         reference = spawn("--impl", "filterpy", "--filter", name, "--n-tracks", str(args.filterpy_tracks))
         results.append(reference)
@@ -203,7 +211,8 @@ def main() -> None:
                     results.append(r)
                     print(f"{name:6} {label:14} {dtype:8} {n:7d} {r['track_steps_per_s']:14,.0f} "
                           f"{r['ratio_vs_filterpy']:11.1f} {r['peak_rss_mb']:12.0f} {r['rollout_track_steps_per_s']:14,.0f} "
-                          f"{r['rollout_vs_scan_by_scan']:15.2f}")
+                          f"{r['rollout_vs_scan_by_scan']:15.2f} {r['rollout_state_track_steps_per_s']:14,.0f} "
+                          f"{r['rollout_state_vs_scan_by_scan']:15.2f}")
     targets = []
     for name, target in (("kf", 5e6), ("imm", 1e6)):  # the issue's: float32 at N = 100k, native
         hit = [r for r in results if r["filter"] == name and r["impl"] == "native" and r["dtype"] == "float32" and r["n_tracks"] == 100_000]

@@ -138,17 +138,18 @@ class Estimator(TensorDictModuleBase):
         if not self.native or type(self).native_step is Estimator.native_step or self.extra_in_keys:
             return None
         inputs, carry = self._flat_sequence(sequence, state)
-        out = self.native_sequence(tuple(inputs), carry)
+        out = self.native_sequence(tuple(inputs), carry, wanted)
         if out is None:
             return None
         batch = sequence.batch_size
         return {k: out[k].reshape(*batch, *out[k].shape[2:]) for k in wanted}
 
-    def native_sequence(self, inputs: tuple, carry: dict) -> dict | None:
+    def native_sequence(self, inputs: tuple, carry: dict, wanted: Sequence | None = None) -> dict | None:
         """The whole sequence on the kernels: ``inputs`` ``[N, T, ...]`` (``is_init [N, T]``),
-        ``carry`` the state to continue (``[N, ...]``, or empty); outputs ``[N, T, ...]``, or
-        None where the kernel does not apply. This default steps :meth:`native_step` over
-        time-major copies of the inputs; estimators with a sequence kernel override it."""
+        ``carry`` the state to continue (``[N, ...]``, or empty); outputs ``[N, T, ...]`` (at
+        least those in ``wanted``; None: all), or None where the kernel does not apply. This
+        default steps :meth:`native_step` over time-major copies of the inputs; estimators
+        with a sequence kernel override it."""
         steps = inputs[0].shape[1]
         time_major = [t.transpose(0, 1).contiguous() for t in inputs]
         per_step: list = []

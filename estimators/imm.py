@@ -163,11 +163,12 @@ class IMM(Estimator):
         return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
-    def native_sequence(self, inputs, carry):
+    def native_sequence(self, inputs, carry, wanted=None):
         if not self._kernel_serves([*inputs, *carry.values()]):
             return None
         return native.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
-                                   transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
+                                   transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
+                                   wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
         if backends.implementation(self) is not IMM or self.compile:

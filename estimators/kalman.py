@@ -193,10 +193,11 @@ class KalmanFilter(Estimator):
             return None
         return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
-    def native_sequence(self, inputs, carry):
+    def native_sequence(self, inputs, carry, wanted=None):
         if not backends.native_serves(self, [*inputs, *carry.values()], [self.motion], [self.motion.log_noise_std]):
             return None
-        return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry)
+        return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
+                                   wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
         if backends.implementation(self) is not KalmanFilter or self.compile:

@@ -189,8 +189,9 @@ def _register_fakes() -> None:
 
     @torch.library.register_fake("kalmanbench::filter_sequence")
     def _(z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances, transition,
-          initial_probabilities, initial_acceleration_variance, fallback):
-        return filter_outputs(z, kinds, transition, (z.shape[0],))
+          initial_probabilities, initial_acceleration_variance, fallback, keep=()):
+        out = filter_outputs(z, kinds, transition, (z.shape[0],))
+        return [t if not keep or k else t.narrow(0, 0, 0) for t, k in zip(out, keep or [True] * len(out))]
 
     from estimators import native_kalmannet
 
@@ -246,15 +247,20 @@ def run_step(
 
 def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
                  fallback: bool, previous: dict, transition: Tensor | None = None,
-                 initial_probabilities: Tensor | None = None) -> dict:
+                 initial_probabilities: Tensor | None = None, wanted=None) -> dict:
     """:func:`run_step` over whole sequences in one call (``kalmanbench::filter_sequence``):
     ``z [N, T, P, 4]``, ``R [N, T, P, 4, 4]``, ``mask [N, T, P]``, ``dt`` and ``is_init
-    [N, T]``; the outputs ``[N, T, ...]`` (views of the operator's time-major outputs)."""
-    n = z.shape[0]
+    [N, T]``; the outputs ``[N, T, ...]`` (views of the operator's time-major outputs), only
+    those in ``wanted`` (None: all); the others are computed but never stored over time."""
+    n, imm = z.shape[0], transition is not None
+    names = _output_names(imm)
+    keep = [True] * len(names) if wanted is None else [name in set(wanted) for name in names]
     time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
     outputs = torch.ops.kalmanbench.filter_sequence(*time_major, *_state_and_tables(
-        models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities))
-    return _keyed(outputs, len(models), transition is not None, lambda t, *shape: t.transpose(0, 1))
+        models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities), keep)
+    kept = {name: t.transpose(0, 1) for name, t, k in zip(names, outputs, keep) if k}
+    kept[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(n, z.shape[1], 6, 6)
+    return kept
 
 
 def _state_and_tables(models, n: int, initial_acceleration_variance, fallback, previous, transition, initial_probabilities) -> list:
@@ -271,22 +277,21 @@ def _state_and_tables(models, n: int, initial_acceleration_variance, fallback, p
             noise_variances, as_table(transition), as_table(initial_probabilities), initial_acceleration_variance, fallback]
 
 
-def _keyed(outputs: list, r: int, imm: bool, shaped) -> dict:
-    """The operators' outputs under the schema's keys; ``shaped(t, *event_shape)`` gives each
-    its batch shape."""
+def _output_names(imm: bool) -> list:
+    """The filter operators' outputs, in order, under the schema's keys."""
     names = [keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_RESIDUAL,
              keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD, keys.INNOVATION_MASK]
-    if imm:
-        names += [keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE]
+    return names + ([keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE] if imm else [])
+
+
+def _keyed(outputs: list, r: int, imm: bool, shaped) -> dict:
+    """One step's operator outputs under the schema's keys, ``shaped(t, *event_shape)`` giving
+    each its batch shape."""
     events = {keys.PRIOR_STATE: 1, keys.POSTERIOR_STATE: 1, keys.PRIOR_COVARIANCE: 2, keys.POSTERIOR_COVARIANCE: 2,
               keys.INNOVATION_RESIDUAL: 2, keys.INNOVATION_COVARIANCE: 3, keys.INNOVATION_LOG_LIKELIHOOD: 1,
               keys.INNOVATION_MASK: 1, keys.IMM_PRIOR_PROBABILITIES: 1, keys.IMM_PROBABILITIES: 1, keys.IMM_STATE: 2,
               keys.IMM_COVARIANCE: 3}
-    result = {}
-    for name, tensor in zip(names, outputs):
-        event = events[name]
-        result[name] = shaped(tensor, *tensor.shape[tensor.dim() - event:])
-    posterior = result[keys.POSTERIOR_COVARIANCE]
+    result = {name: shaped(t, *t.shape[t.dim() - events[name]:]) for name, t in zip(_output_names(imm), outputs)}
     # Every entry of a Kalman filter's covariance is known: one broadcast flag, no memory.
-    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(posterior.shape)
+    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(result[keys.POSTERIOR_COVARIANCE].shape)
     return result

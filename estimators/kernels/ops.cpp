@@ -76,8 +76,9 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
 
 // One KF or IMM step over every track, or (`steps` > 0) a whole sequence: then the inputs and
 // outputs are time-major, [T, N, ...], so that step t's slice of each is contiguous and the
-// step kernel runs on it unchanged, its state read from step t - 1's outputs.
-std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
+// step kernel runs on it unchanged, its state read from step t - 1's outputs. `keep` (a
+// sequence's, one flag per output, empty for all) says which outputs are returned.
+std::vector<Tensor> filter(const char* op, int64_t steps, const std::vector<bool>& keep, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
                            const Tensor& is_init, const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
                            const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
                            const Tensor& noise_variances, const std::optional<Tensor>& transition,
@@ -123,12 +124,24 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const
     TORCH_CHECK(kinds[j] >= kConstantVelocity && kinds[j] <= kConstantTurn, "kalmanbench::", op, ": unknown model kind ", kinds[j]);
     models[j] = KbModel{kinds[j], turn_rates[j], noise[j]};
   }
+  enum { kPriorState, kPriorCov, kPostState, kPostCov, kResidual, kInnovationCov, kLogLikelihood, kUpdates, kPriorProb, kProb,
+         kModelState, kModelCov, kOutputs };
+  const int outputs = imm ? kOutputs : kPriorProb;
+  TORCH_CHECK(keep.empty() || int64_t(keep.size()) == outputs, "kalmanbench::", op, ": keep has one flag per output (", outputs,
+              "), got ", keep.size());
+  // A sequence's output that is not kept is written into a scratch of one step (two for the
+  // state the next step reads), reused along the sequence, and returned with no steps.
+  const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
+  auto rows = [&](int k) -> int64_t {
+    if (!sequence || keep.empty() || keep[k]) return std::max<int64_t>(steps, 1);
+    return (k == state_out || k == cov_out || (imm && k == kProb)) ? std::min<int64_t>(steps, 2) : 1;
+  };
   // Outputs, and each one's elements per step (for step t's slice).
   const auto options = z.options();
   std::vector<Tensor> out;
   std::vector<int64_t> per_step;
   auto add = [&](const Shape& shape, at::ScalarType type = at::ScalarType::Undefined) {
-    Shape full = time;
+    Shape full = sequence ? Shape{rows(int(out.size()))} : Shape{};
     full.insert(full.end(), shape.begin(), shape.end());
     out.push_back(at::empty(full, options.dtype(type == at::ScalarType::Undefined ? dtype : type)));
     per_step.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
@@ -136,14 +149,18 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const
   add({n, 6}), add({n, 6, 6}), add({n, 6}), add({n, 6, 6}), add({n, points, 4}), add({n, points, 4, 4}), add({n, points});
   add({n, points}, at::kBool);
   if (imm) add({n, r}), add({n, r}), add({n, r, 6}), add({n, r, 6, 6});
-  if (n == 0) return out;
+  auto returned = [&] {
+    if (sequence)
+      for (int k = 0; k < outputs; ++k)
+        if (out[k].size(0) != steps) out[k] = out[k].narrow(0, 0, 0);
+    return out;
+  };
+  if (n == 0) return returned();
 
   const size_t item = dtype == at::kFloat ? 4 : 8;
   auto at_step = [&](const Tensor& t, int64_t step, int64_t count, size_t size) {
-    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(step) * size_t(count) * size);
+    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(step % std::max<int64_t>(t.size(0), 1) * count) * size);
   };
-  enum { kPriorState, kPriorCov, kPostState, kPostCov, kResidual, kInnovationCov, kLogLikelihood, kUpdates, kPriorProb, kProb,
-         kModelState, kModelCov };
   const bool single = dtype == at::kFloat;
   for (int64_t t = 0; t < std::max<int64_t>(steps, 1); ++t) {
     KbStep a{};
@@ -159,7 +176,6 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const
     if (t == 0) {
       a.prob_in = pointer(probabilities), a.state_in = pointer(state), a.cov_in = pointer(covariance);
     } else {  // the previous step's outputs
-      const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
       a.state_in = at_step(out[state_out], t - 1, per_step[state_out], item);
       a.cov_in = at_step(out[cov_out], t - 1, per_step[cov_out], item);
       if (imm) a.prob_in = at_step(out[kProb], t - 1, per_step[kProb], item);
@@ -173,7 +189,7 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const Tensor& z, const
     if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
     else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
   }
-  return out;
+  return returned();
 }
 
 std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
@@ -182,7 +198,7 @@ std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& 
                                 const Tensor& noise_variances, const std::optional<Tensor>& transition,
                                 const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
                                 bool fallback) {
-  return filter("filter_step", 0, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances,
+  return filter("filter_step", 0, {}, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances,
                 transition, initial_probabilities, initial_acceleration_variance, fallback);
 }
 
@@ -191,17 +207,18 @@ std::vector<Tensor> filter_sequence(const Tensor& z, const Tensor& R, const Tens
                                     const std::optional<Tensor>& covariance, c10::IntArrayRef kinds,
                                     c10::ArrayRef<double> turn_rates, const Tensor& noise_variances,
                                     const std::optional<Tensor>& transition, const std::optional<Tensor>& initial_probabilities,
-                                    double initial_acceleration_variance, bool fallback) {
+                                    double initial_acceleration_variance, bool fallback, const c10::List<bool>& keep_list) {
+  const std::vector<bool> keep(keep_list.begin(), keep_list.end());
   TORCH_CHECK(z.dim() == 4, "kalmanbench::filter_sequence: z must be [T, N, P, 4], got ", shape_text(z.sizes()));
   if (z.size(0) == 0) {  // no steps: empty outputs of the sequence's shapes
-    auto out = filter("filter_sequence", 1, z.new_empty({1, z.size(1), z.size(2), 4}), R.new_empty({1, z.size(1), z.size(2), 4, 4}),
+    auto out = filter("filter_sequence", 1, {}, z.new_empty({1, z.size(1), z.size(2), 4}), R.new_empty({1, z.size(1), z.size(2), 4, 4}),
                       mask.new_zeros({1, z.size(1), z.size(2)}), dt.new_ones({1, z.size(1)}), is_init.new_ones({1, z.size(1)}),
                       std::nullopt, std::nullopt, std::nullopt, kinds, turn_rates, noise_variances, transition, initial_probabilities,
                       initial_acceleration_variance, fallback);
     for (auto& t : out) t = t.narrow(0, 0, 0);
     return out;
   }
-  return filter("filter_sequence", z.size(0), z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates,
+  return filter("filter_sequence", z.size(0), keep, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates,
                 noise_variances, transition, initial_probabilities, initial_acceleration_variance, fallback);
 }
 
@@ -490,7 +507,7 @@ TORCH_LIBRARY(kalmanbench, m) {
   m.def(
       "filter_sequence(Tensor z, Tensor R, Tensor mask, Tensor dt, Tensor is_init, Tensor? probabilities, Tensor? state, "
       "Tensor? covariance, int[] kinds, float[] turn_rates, Tensor noise_variances, Tensor? transition, "
-      "Tensor? initial_probabilities, float initial_acceleration_variance, bool fallback) -> Tensor[]");
+      "Tensor? initial_probabilities, float initial_acceleration_variance, bool fallback, bool[] keep=[]) -> Tensor[]");
   m.def(
       "kalmannet(Tensor[] weights, Tensor initial_q, Tensor initial_sigma, Tensor initial_s, Tensor? state_scale, Tensor z, "
       "Tensor updates, Tensor transition, Tensor is_init, Tensor init_state, Tensor[] state, Tensor? R, Tensor? init_cov) "

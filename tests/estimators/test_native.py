@@ -111,9 +111,9 @@ class _LoggingKalmanFilter(KalmanFilter):
 
     calls = 0
 
-    def native_sequence(self, inputs, carry):
+    def native_sequence(self, inputs, carry, wanted=None):
         self.calls += 1
-        return super().native_sequence(inputs, carry)
+        return super().native_sequence(inputs, carry, wanted)
 
 
 class _ScaledStepKalmanFilter(KalmanFilter):

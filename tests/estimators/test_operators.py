@@ -65,6 +65,15 @@ def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried):
         for whole, one in zip(sequence, out):
             torch.testing.assert_close(whole[t], one, rtol=0, atol=0)
         state = [out[9], out[10], out[11]] if imm else [None, out[2], out[3]]
+    # Outputs not kept come back without steps; the kept ones are unchanged.
+    keep = [k in (2, 3) for k in range(len(sequence))]
+    torch.library.opcheck(ops.filter_sequence, (*inputs, *rest, keep))
+    lean = ops.filter_sequence(*inputs, *rest, keep)
+    for k, (whole, kept) in enumerate(zip(sequence, lean)):
+        if keep[k]:
+            torch.testing.assert_close(kept, whole, rtol=0, atol=0)
+        else:
+            assert kept.shape == (0, *whole.shape[1:])
 
 
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
