@@ -64,6 +64,12 @@ KINDS = {"ConstantVelocity": 0, "ConstantAcceleration": 1, "ConstantTurn": 2}
 MAX_MODELS = 8  # kMaxModels in kernels.h: the IMM modes the step kernel holds in registers
 
 
+def thread_flags() -> list[str]:
+    """ATen's ``parallel_for`` is inline OpenMP in torch builds that use OpenMP (Linux wheels):
+    without ``-fopenmp`` its pragma is ignored and the kernels run on one thread."""
+    return ["-fopenmp"] if torch.backends.openmp.is_available() and platform.system() == "Linux" else []
+
+
 def machine_flags(machine: str | None = None) -> list[str]:
     """Tuning for the building machine's own CPU (the library is built where it runs)."""
     machine = (machine or platform.machine()).lower()
@@ -114,7 +120,7 @@ def _ninja_on_path() -> None:
 def build_target() -> tuple[str, Path, list[str]]:
     """The library's name (a digest of what the build depends on), its build directory in
     the cache, and the compiler flags."""
-    flags = [*FLAGS, *machine_flags()]
+    flags = [*FLAGS, *machine_flags(), *thread_flags()]
     texts = [path.read_text() for path in (*SOURCES, *HEADERS)]
     digest = hashlib.sha256("\n".join([*texts, *flags, torch.__version__, os.environ.get("CXX", ""), _cpu_identity()]).encode())
     name = f"kalmanbench_kernels_{digest.hexdigest()[:16]}"
@@ -137,8 +143,8 @@ def _build() -> None:
             _ninja_on_path()
             print(f"kalmanbench: building the native kernels into {build_directory} (once, about a minute)", file=sys.stderr)
             try:
-                cpp_extension.load(name, [str(s) for s in SOURCES], extra_cflags=flags, build_directory=str(build_directory),
-                                   is_python_module=False, verbose=False)
+                cpp_extension.load(name, [str(s) for s in SOURCES], extra_cflags=flags, extra_ldflags=thread_flags(),
+                                   build_directory=str(build_directory), is_python_module=False, verbose=False)
             except Exception as err:  # the compiler's output is the useful part: keep its end
                 raise RuntimeError(str(err)[-3000:]) from None
             built.write_text(str(library))

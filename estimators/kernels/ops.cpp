@@ -11,6 +11,7 @@
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
 //   kalmanbench::release_training_memory, tape_shape: the training tape's pool and shape
+//   kalmanbench::parallel_threads  how many threads the kernels' parallel loop uses (a check)
 
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
@@ -26,6 +27,9 @@
 #include <functional>
 #include <mutex>
 #include <numeric>
+#include <set>
+#include <thread>
+#include <chrono>
 #include <utility>
 #include <string>
 #include <vector>
@@ -492,6 +496,21 @@ std::vector<Tensor> kalmannet_backward(at::TensorList weights, const std::option
 
 void release_training_memory() { TapePool::get().release(); }
 
+// How many distinct threads kb_parallel runs `parts` parts on: the kernels' threading as
+// built (ATen's parallel_for is inline OpenMP; without -fopenmp it is one thread).
+int64_t parallel_threads(int64_t parts) {
+  std::mutex mutex;
+  std::set<std::thread::id> seen;
+  struct Context { std::mutex* mutex; std::set<std::thread::id>* seen; } context{&mutex, &seen};
+  kb_parallel(parts, [](void* raw, int64_t) {
+    auto* c = static_cast<Context*>(raw);
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // long enough that no thread takes two parts
+    std::lock_guard<std::mutex> lock(*c->mutex);
+    c->seen->insert(std::this_thread::get_id());
+  }, &context);
+  return int64_t(seen.size());
+}
+
 // The training tape's shape [rows, columns] (for the fake implementation).
 std::vector<int64_t> tape_shape(int64_t n, int64_t steps, int64_t points, int64_t in_mult, bool double_precision) {
   return {tape_offsets(in_mult)[kTapeD5], steps * points * padded_tracks(n, double_precision ? at::kDouble : at::kFloat)};
@@ -521,6 +540,7 @@ TORCH_LIBRARY(kalmanbench, m) {
       "Tensor? grad_gain, Tensor? grad_residual, Tensor?[] grad_state) -> Tensor[]");
   m.def("release_training_memory() -> ()", &release_training_memory);
   m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);
+  m.def("parallel_threads(int parts) -> int", &parallel_threads);
 }
 
 TORCH_LIBRARY_IMPL(kalmanbench, CPU, m) {

@@ -192,6 +192,19 @@ def test_machine_flags_are_per_platform():
     assert native.machine_flags("riscv64") == []
 
 
+def test_kernels_run_on_torchs_threads():
+    """The kernels' parallel loop uses torch's intra-op pool, as many threads as it allows (a
+    build without OpenMP's flag silently ran everything on one thread)."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert ops.parallel_threads(2) == 2
+        torch.set_num_threads(1)
+        assert ops.parallel_threads(2) == 1
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_kernel_threads_come_from_torch(monkeypatch):
     """The step kernel splits large batches over torch's intra-op threads: with one thread and
     with two it gives identical outputs (each track is computed by one lane either way)."""
@@ -218,3 +231,18 @@ def test_estimators_run_under_torch_compile_and_equal_eager(make):
         compiled = rollout(make(compile=True, native=False), seq)
     for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.slow  # two builds' worth of compiling on two cores
+def test_concurrent_first_builds_build_once(tmp_path):
+    """DDP ranks or test workers starting together: one builds, the others wait for its lock
+    and load the result (before the file lock, each compiled)."""
+    import os
+    import sys
+
+    env = {**os.environ, "KALMANBENCH_CACHE": str(tmp_path / "cache")}
+    code = "from estimators import native; import sys; sys.exit(0 if native.available() else 1)"
+    workers = [subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    errors = [worker.communicate(timeout=600)[1] for worker in workers]
+    assert [worker.returncode for worker in workers] == [0, 0], errors
+    assert sum("building the native kernels" in err for err in errors) == 1, errors
