@@ -95,7 +95,7 @@ def test_kalmannet_backward_passes_opcheck():
     grads = [torch.randn_like(t) for t in out[:-1]]
     backward_args = ([w.detach() for w in weights], state_scale, z, updates, transition, is_init, False, out[-3], out[-2],
                      out[-1], grads[0], grads[-2], grads[-1], grads[1:-2])
-    torch.library.opcheck(ops.kalmannet_backward, backward_args, test_utils=("test_schema", "test_faketensor"))
+    torch.library.opcheck(ops.kalmannet_backward, backward_args)
 
 
 @pytest.mark.parametrize("index, bad, message", [
