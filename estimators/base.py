@@ -135,7 +135,7 @@ class Estimator(TensorDictModuleBase):
     def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
         """The no-gradient sequence on the fused kernels, in plain tensors (no tensordict per
         step): :meth:`native_sequence` decides whether it applies. None where it does not."""
-        if not self.native or type(self).native_step is Estimator.native_step or self.extra_in_keys:
+        if not self.native or type(self).native_sequence is Estimator.native_sequence or self.extra_in_keys:
             return None
         inputs, carry = self._flat_sequence(sequence, state)
         out = self.native_sequence(tuple(inputs), carry, wanted)
@@ -147,21 +147,10 @@ class Estimator(TensorDictModuleBase):
     def native_sequence(self, inputs: tuple, carry: dict, wanted: Sequence | None = None) -> dict | None:
         """The whole sequence on the kernels: ``inputs`` ``[N, T, ...]`` (``is_init [N, T]``),
         ``carry`` the state to continue (``[N, ...]``, or empty); outputs ``[N, T, ...]`` (at
-        least those in ``wanted``; None: all), or None where the kernel does not apply. This
-        default steps :meth:`native_step` over time-major copies of the inputs; estimators
-        with a sequence kernel override it."""
-        steps = inputs[0].shape[1]
-        time_major = [t.transpose(0, 1).contiguous() for t in inputs]
-        per_step: list = []
-        for t in range(steps):
-            out = self.native_step(tuple(x[t] for x in time_major), carry)
-            if out is None:
-                if t:  # applicability does not change along a sequence
-                    raise RuntimeError(f"{type(self).__name__}: the native step stopped applying at step {t}")
-                return None
-            carry = {k: out[k] for k in self.state_keys}
-            per_step.append(out)
-        return {k: torch.stack([out[k] for out in per_step], 1) for k in per_step[0]} if per_step else None
+        least those in ``wanted``; None: all), or None where the kernel does not apply.
+        Estimators without a sequence kernel keep this default: their steps then run one by
+        one (each on :meth:`native_step` where that applies)."""
+        return None
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
         """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does

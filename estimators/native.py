@@ -248,7 +248,8 @@ def run_step(
     inputs = (flat(z, n, points, 4), flat(R, n, points, 4, 4), flat(mask, n, points), flat(dt, n), flat(is_init, n))
     outputs = torch.ops.kalmanbench.filter_step(*inputs, *_state_and_tables(
         models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities))
-    return _keyed(outputs, len(models), transition is not None, lambda t, *shape: t.reshape(*batch_shape, *shape))
+    result = {name: t.reshape(*batch_shape, *t.shape[1:]) for name, t in zip(_output_names(transition is not None), outputs)}
+    return {**result, keys.POSTERIOR_COVARIANCE_KNOWN: _all_known(result[keys.POSTERIOR_COVARIANCE].shape)}
 
 
 def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
@@ -260,12 +261,13 @@ def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init
     those in ``wanted`` (None: all); the others are computed but never stored over time."""
     n, imm = z.shape[0], transition is not None
     names = _output_names(imm)
-    keep = [True] * len(names) if wanted is None else [name in set(wanted) for name in names]
+    wanted = set(names if wanted is None else wanted)
+    keep = [name in wanted for name in names]
     time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
     outputs = torch.ops.kalmanbench.filter_sequence(*time_major, *_state_and_tables(
         models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities), keep)
     kept = {name: t.transpose(0, 1) for name, t, k in zip(names, outputs, keep) if k}
-    kept[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(n, z.shape[1], 6, 6)
+    kept[keys.POSTERIOR_COVARIANCE_KNOWN] = _all_known((n, z.shape[1], 6, 6))
     return kept
 
 
@@ -290,14 +292,6 @@ def _output_names(imm: bool) -> list:
     return names + ([keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE] if imm else [])
 
 
-def _keyed(outputs: list, r: int, imm: bool, shaped) -> dict:
-    """One step's operator outputs under the schema's keys, ``shaped(t, *event_shape)`` giving
-    each its batch shape."""
-    events = {keys.PRIOR_STATE: 1, keys.POSTERIOR_STATE: 1, keys.PRIOR_COVARIANCE: 2, keys.POSTERIOR_COVARIANCE: 2,
-              keys.INNOVATION_RESIDUAL: 2, keys.INNOVATION_COVARIANCE: 3, keys.INNOVATION_LOG_LIKELIHOOD: 1,
-              keys.INNOVATION_MASK: 1, keys.IMM_PRIOR_PROBABILITIES: 1, keys.IMM_PROBABILITIES: 1, keys.IMM_STATE: 2,
-              keys.IMM_COVARIANCE: 3}
-    result = {name: shaped(t, *t.shape[t.dim() - events[name]:]) for name, t in zip(_output_names(imm), outputs)}
-    # Every entry of a Kalman filter's covariance is known: one broadcast flag, no memory.
-    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones((), dtype=torch.bool).expand(result[keys.POSTERIOR_COVARIANCE].shape)
-    return result
+def _all_known(shape) -> Tensor:
+    """A Kalman filter knows every entry of its covariance: one broadcast flag, no memory."""
+    return torch.ones((), dtype=torch.bool).expand(shape)

@@ -78,21 +78,21 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
 
 // ---- filter_step, filter_sequence ----
 
-// One KF or IMM step over every track, or (`steps` > 0) a whole sequence: then the inputs and
+// One KF or IMM step over every track, or (`sequence`) a whole one, T >= 0 steps: then the inputs and
 // outputs are time-major, [T, N, ...], so that step t's slice of each is contiguous and the
 // step kernel runs on it unchanged, its state read from step t - 1's outputs. `keep` (a
 // sequence's, one flag per output, empty for all) says which outputs are returned.
-std::vector<Tensor> filter(const char* op, int64_t steps, const std::vector<bool>& keep, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
+std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool>& keep, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
                            const Tensor& is_init, const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
                            const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
                            const Tensor& noise_variances, const std::optional<Tensor>& transition,
                            const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
                            bool fallback) {
-  const bool sequence = steps > 0;
   const int64_t lead = sequence ? 1 : 0;
   const auto dtype = float_dtype(z, op, "z");
   TORCH_CHECK(z.dim() == 3 + lead, "kalmanbench::", op, ": z must be ", sequence ? "[T, N, P, 4]" : "[N, P, 4]", ", got ",
               shape_text(z.sizes()));
+  const int64_t steps = sequence ? z.size(0) : 1;
   const int64_t n = z.size(lead), points = z.size(lead + 1), r = int64_t(kinds.size());
   const bool imm = transition.has_value();
   TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::", op, ": 1 to ", kMaxModels, " models, got ", r);
@@ -137,8 +137,8 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const std::vector<bool
   // state the next step reads), reused along the sequence, and returned with no steps.
   const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
   auto rows = [&](int k) -> int64_t {
-    if (!sequence || keep.empty() || keep[k]) return std::max<int64_t>(steps, 1);
-    return (k == state_out || k == cov_out || (imm && k == kProb)) ? std::min<int64_t>(steps, 2) : 1;
+    if (keep.empty() || keep[k]) return steps;
+    return std::min<int64_t>(steps, (k == state_out || k == cov_out || (imm && k == kProb)) ? 2 : 1);
   };
   // Outputs, and each one's elements per step (for step t's slice).
   const auto options = z.options();
@@ -159,14 +159,16 @@ std::vector<Tensor> filter(const char* op, int64_t steps, const std::vector<bool
         if (out[k].size(0) != steps) out[k] = out[k].narrow(0, 0, 0);
     return out;
   };
-  if (n == 0) return returned();
+  if (n == 0 || steps == 0) return returned();
 
   const size_t item = dtype == at::kFloat ? 4 : 8;
+  // Step `step`'s slice of a sequence's array (a scratch of fewer rows is cycled through).
   auto at_step = [&](const Tensor& t, int64_t step, int64_t count, size_t size) {
-    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(step % std::max<int64_t>(t.size(0), 1) * count) * size);
+    const int64_t slot = sequence ? step % t.size(0) : 0;
+    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(slot * count) * size);
   };
   const bool single = dtype == at::kFloat;
-  for (int64_t t = 0; t < std::max<int64_t>(steps, 1); ++t) {
+  for (int64_t t = 0; t < steps; ++t) {
     KbStep a{};
     a.n = n, a.points = points, a.has_state = has_state || t > 0, a.fallback = fallback, a.n_models = r;
     a.threads = at::get_num_threads();
@@ -202,7 +204,7 @@ std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& 
                                 const Tensor& noise_variances, const std::optional<Tensor>& transition,
                                 const std::optional<Tensor>& initial_probabilities, double initial_acceleration_variance,
                                 bool fallback) {
-  return filter("filter_step", 0, {}, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances,
+  return filter("filter_step", false, {}, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances,
                 transition, initial_probabilities, initial_acceleration_variance, fallback);
 }
 
@@ -213,16 +215,7 @@ std::vector<Tensor> filter_sequence(const Tensor& z, const Tensor& R, const Tens
                                     const std::optional<Tensor>& transition, const std::optional<Tensor>& initial_probabilities,
                                     double initial_acceleration_variance, bool fallback, const c10::List<bool>& keep_list) {
   const std::vector<bool> keep(keep_list.begin(), keep_list.end());
-  TORCH_CHECK(z.dim() == 4, "kalmanbench::filter_sequence: z must be [T, N, P, 4], got ", shape_text(z.sizes()));
-  if (z.size(0) == 0) {  // no steps: empty outputs of the sequence's shapes
-    auto out = filter("filter_sequence", 1, {}, z.new_empty({1, z.size(1), z.size(2), 4}), R.new_empty({1, z.size(1), z.size(2), 4, 4}),
-                      mask.new_zeros({1, z.size(1), z.size(2)}), dt.new_ones({1, z.size(1)}), is_init.new_ones({1, z.size(1)}),
-                      std::nullopt, std::nullopt, std::nullopt, kinds, turn_rates, noise_variances, transition, initial_probabilities,
-                      initial_acceleration_variance, fallback);
-    for (auto& t : out) t = t.narrow(0, 0, 0);
-    return out;
-  }
-  return filter("filter_sequence", z.size(0), keep, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates,
+  return filter("filter_sequence", true, keep, z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates,
                 noise_variances, transition, initial_probabilities, initial_acceleration_variance, fallback);
 }
 

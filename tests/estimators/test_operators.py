@@ -74,6 +74,9 @@ def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried):
             torch.testing.assert_close(kept, whole, rtol=0, atol=0)
         else:
             assert kept.shape == (0, *whole.shape[1:])
+    # No steps: empty outputs of the sequence's shapes, the carried state still checked.
+    empty = ops.filter_sequence(*(t[:0] for t in inputs), *rest)
+    assert [t.shape for t in empty] == [(0, *t.shape[1:]) for t in sequence]
 
 
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
