@@ -3,11 +3,13 @@
 from estimators import backends, dense, keys
 from estimators.base import Estimator
 from estimators.imm import IMM
-from estimators.kalman import KalmanFilter
+from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
+from estimators.measurements import MeasurementModel, Position, PositionVelocity, RadarDetection
 from estimators.kalmannet import KalmanNet
 from estimators.oracle import OracleFilter
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 from estimators.rollout import rollout
+from estimators.updates import SigmaPoints
 
 __all__ = [
     "IMM",
@@ -17,8 +19,14 @@ __all__ = [
     "Estimator",
     "KalmanFilter",
     "KalmanNet",
+    "MeasurementModel",
     "MotionModel",
     "OracleFilter",
+    "Position",
+    "PositionVelocity",
+    "RadarDetection",
+    "SigmaPoints",
+    "UnscentedKalmanFilter",
     "dense",
     "keys",
     "rollout",

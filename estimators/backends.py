@@ -95,7 +95,9 @@ def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (
     """Whether ``estimator``'s kernel runs this call.
 
     Args:
-        estimator: its ``native`` flag and its class (and ``components``'), by :func:`implementation`.
+        estimator: its ``native`` flag, its class (and ``components``'), by :func:`implementation`,
+            and its ``fast_paths_apply()`` where it has one (a filter configured with a
+            measurement model or an update the kernel does not compute says no there).
         tensors: the call's inputs and state.
         components: the objects whose equations the kernel also computes (motion models, the
             gain network); each must have a registered implementation.
@@ -105,6 +107,8 @@ def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (
             training kernel gives them); otherwise nothing may need a gradient.
     """
     if not estimator.native or implementation(estimator) is None or any(implementation(c) is None for c in components):
+        return False
+    if not getattr(estimator, "fast_paths_apply", lambda: True)():
         return False
     if training:
         if needs_gradient(tensors):

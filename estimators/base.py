@@ -62,10 +62,20 @@ class Estimator(TensorDictModuleBase):
         self.compile = compile
         self.native = native
         self._compiled_step = None
+        self._set_keys()
+
+    def _set_keys(self) -> None:
         self.in_keys = [*keys.STEP_INPUT_KEYS, *self.extra_in_keys, *self.state_keys]
         out = [*keys.COMMON_OUTPUT_KEYS]
         out += [k for k in (*self.extra_out_keys, *self.state_keys) if k not in out]
         self.out_keys = out
+
+    def set_measurement(self, measurement) -> None:
+        """Use ``measurement`` (a :class:`~estimators.measurements.MeasurementModel`): its
+        context keys become step inputs, and validation expects its dimension."""
+        self.measurement = measurement
+        self.extra_in_keys = (*type(self).extra_in_keys, *measurement.context_keys)
+        self._set_keys()
 
     def step(
         self,
@@ -79,8 +89,8 @@ class Estimator(TensorDictModuleBase):
         """One step on plain tensors.
 
         Args:
-            z: ``[*B, P, 4]`` measurement points.
-            R: ``[*B, P, 4, 4]`` their covariances.
+            z: ``[*B, P, n]`` measurement points (``n = 4`` for the default model).
+            R: ``[*B, P, n, n]`` their covariances.
             mask: ``[*B, P]`` which points are real.
             dt: ``[*B]`` seconds since the previous step (ignored where ``is_init``).
             is_init: ``[*B]`` bool, this step starts the track.
@@ -117,7 +127,7 @@ class Estimator(TensorDictModuleBase):
         """A whole sequence's inputs checked once (unless ``validate`` is off); without ``state``
         its first step must start every track."""
         if self.validate:
-            check_step_inputs(sequence)
+            check_step_inputs(sequence, measurement=getattr(self, "measurement", None))
             if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
 
@@ -169,7 +179,14 @@ class Estimator(TensorDictModuleBase):
         device=None,
     ) -> Composite:
         """The spec of one step's outputs for ``batch_shape`` tracks and ``n_points`` points."""
-        return keys.output_spec(batch_shape, n_points, dtype, device, self.state_spec(batch_shape, dtype, device))
+        measurement = getattr(self, "measurement", None)
+        return keys.output_spec(batch_shape, n_points, dtype, device, self.state_spec(batch_shape, dtype, device),
+                                keys.MEASUREMENT_DIM if measurement is None else measurement.dim)
+
+    def input_spec(self, batch_shape: Sequence[int], n_points: int, dtype: torch.dtype = torch.float32,
+                   device=None) -> Composite:
+        """The spec of one step's inputs (the measurement model's dimension and context keys)."""
+        return keys.step_input_spec(batch_shape, n_points, dtype, device, getattr(self, "measurement", None))
 
     def run_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None = None,
                      out_keys: Sequence | None = None) -> TensorDictBase:
@@ -197,7 +214,7 @@ class Estimator(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state_keys = self.state_keys
         if self.validate:
-            check_step_inputs(tensordict, state_keys)
+            check_step_inputs(tensordict, state_keys, getattr(self, "measurement", None))
         state = {k: tensordict.get(k) for k in (*state_keys, *self.extra_in_keys) if tensordict.get(k, None) is not None}
         inputs = (
             tensordict.get(keys.MEASUREMENT_Z),

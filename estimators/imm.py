@@ -17,7 +17,9 @@ from estimators import backends, dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.kalman import checked_initial_acceleration_std, initial_estimate, predict_entries, schema_outputs, update_entries
+from estimators.measurements import MeasurementModel, PositionVelocity
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
+from estimators.updates import SigmaPoints, measurement_update
 
 # Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
 # turning at an urban junction (radius ~15-30 m at 5-10 m/s); gentler turns and lane
@@ -74,6 +76,11 @@ class IMM(Estimator):
         initial_probabilities: mode probabilities at a track's start (default uniform).
         learnable_transition: fit the transition matrix by gradient descent (row-wise
             softmax of logits keeps it a Markov matrix).
+        measurement: the measurement model (default
+            :class:`~estimators.measurements.PositionVelocity`); a nonlinear one makes every
+            mode an EKF, or a UKF with ``sigma_points``.
+        sigma_points: :class:`~estimators.updates.SigmaPoints` for unscented modes (default
+            None: linearised updates).
         initial_acceleration_std: prior acceleration std at a track's start (m/s²).
         validate: check each step's inputs.
         float64_fallback, compile, native: see :class:`~estimators.base.Estimator`.
@@ -96,6 +103,8 @@ class IMM(Estimator):
         transition: Sequence[Sequence[float]] | Tensor | None = None,
         initial_probabilities: Sequence[float] | Tensor | None = None,
         learnable_transition: bool = False,
+        measurement: MeasurementModel | None = None,
+        sigma_points: SigmaPoints | None = None,
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
         float64_fallback: bool = True,
@@ -103,6 +112,8 @@ class IMM(Estimator):
         native: bool = True,
     ) -> None:
         super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile, native=native)
+        self.set_measurement(measurement if measurement is not None else PositionVelocity())
+        self.sigma_points = sigma_points
         self.models = nn.ModuleList(models if models is not None else default_models())
         r = len(self.models)
         if r == 0:
@@ -153,9 +164,15 @@ class IMM(Estimator):
         covs = [[over_models([P[d][e] for _, P in per_model]) for e in range(6)] for d in range(6)]
         return predicted, states, covs
 
+    def fast_paths_apply(self) -> bool:
+        """Whether the kernels and the dense path compute this filter's update: the default
+        measurement model, linear updates."""
+        return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
+
     def _kernel_serves(self, tensors) -> bool:
         parameters = [self.transition_logits, *(m.log_noise_std for m in self.models)]
-        return len(self.models) <= native.MAX_MODELS and backends.native_serves(self, tensors, list(self.models), parameters)
+        return len(self.models) <= native.MAX_MODELS and backends.native_serves(
+            self, tensors, [*self.models, self.measurement], parameters)
 
     def native_step(self, inputs, state):
         if not self._kernel_serves([*inputs, *state.values()]):
@@ -171,7 +188,7 @@ class IMM(Estimator):
                                    wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
-        if backends.implementation(self) is not IMM or self.compile:
+        if backends.implementation(self) is not IMM or self.compile or not self.fast_paths_apply():
             return None
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
                              is_init, self.initial_acceleration_std**2, carry)
@@ -179,7 +196,9 @@ class IMM(Estimator):
     def step(self, z, R, mask, dt, is_init, state):
         r = len(self.models)
         dtype = z.dtype
-        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
+        context = {k: state[k] for k in self.measurement.context_keys}
+        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2,
+                                                      None if self.fast_paths_apply() else self.measurement, context)
         init_probs = self.initial_probabilities.to(dtype).expand(*z.shape[:-2], r)
         # Every model starts from the same estimate: entries [*B, 1] broadcast over the models.
         states = [x[..., None] for x in la.unpack_vector(init_state)]
@@ -199,13 +218,19 @@ class IMM(Estimator):
         residuals, innovation_covs, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
             valid = updates[..., point]
-            z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
-            R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
-            out = update_entries(states, covs, z_point, R_point, valid[..., None])
-            # The mixture's predictive moments for this point, for NIS and its likelihood.
-            predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
-            residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
-            innovation_covs.append(la.pack(innovation_cov, like=dt))
+            if self.fast_paths_apply():
+                z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
+                R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
+                out = update_entries(states, covs, z_point, R_point, valid[..., None])
+                # The mixture's predictive moments for this point, for NIS and its likelihood.
+                predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
+                residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
+                innovation_covs.append(la.pack(innovation_cov, like=dt))
+            else:
+                out, residual, innovation_cov = self._model_update(states, covs, log_weights.exp(), z[..., point, :],
+                                                                   R[..., point, :, :], valid, context, point, dt)
+                residuals.append(residual)
+                innovation_covs.append(innovation_cov)
             joint = log_weights + out["log_likelihood"]
             log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
             log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
@@ -220,6 +245,28 @@ class IMM(Estimator):
             keys.IMM_STATE: la.pack(states, like=probabilities),
             keys.IMM_COVARIANCE: la.pack(covs, like=probabilities),
         }
+
+
+    def _model_update(self, states, covs, weights, z, R, valid, context, point, like):
+        """Every mode's update with any measurement model (:mod:`estimators.updates`), on
+        dense ``[*B, r, ...]`` tensors; returns the per-mode outputs as entries, and the
+        mixture's residual and innovation covariance (moment matched, angles wrapped)."""
+        r = len(self.models)
+        state = la.pack(states, like=like[..., None]).expand(*like.shape, r, 6)
+        cov = la.pack(covs, like=like[..., None]).expand(*like.shape, r, 6, 6)
+        over_modes = lambda t: t.unsqueeze(-2).expand(*t.shape[:-1], r, t.shape[-1])  # noqa: E731
+        out = measurement_update(state, cov, over_modes(z), R.unsqueeze(-3).expand(*R.shape[:-2], r, *R.shape[-2:]),
+                                 valid[..., None].expand(*valid.shape, r), self.measurement,
+                                 {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
+        predicted = out["predicted"]
+        # The mixture's mean, angles taken relative to mode 0's prediction.
+        mixture = predicted[..., 0, :] + (weights[..., None] * self.measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
+        spread = self.measurement.residual(predicted, mixture.unsqueeze(-2))
+        innovation_cov = (weights[..., None, None] * (out["innovation_covariance"] + spread[..., :, None] * spread[..., None, :])).sum(-3)
+        residual = torch.where(valid[..., None], self.measurement.residual(z, mixture), 0.0)
+        entries = {"state": la.unpack_vector(out["state"]), "covariance": la.unpack(out["covariance"]),
+                   "log_likelihood": out["log_likelihood"]}
+        return entries, residual, innovation_cov
 
 
 def combine(weights: Tensor, means: la.Vector, covariances: la.Matrix, model_dim: int = -1):

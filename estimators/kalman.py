@@ -16,7 +16,9 @@ from torch import Tensor
 from estimators import backends, dense, keys, native
 from estimators import linalg as la
 from estimators.base import Estimator
+from estimators.measurements import MeasurementModel, PositionVelocity
 from estimators.motion import ConstantAcceleration, MotionModel
+from estimators.updates import SigmaPoints, measurement_update
 
 N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
@@ -108,22 +110,31 @@ def checked_initial_acceleration_std(value: float) -> float:
     return float(value)
 
 
-def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: Tensor,
+                     measurement: MeasurementModel | None = None, context: dict | None = None
+                     ) -> tuple[Tensor, Tensor, Tensor]:
     """Start a track from its first real point: ``x = (z, 0, 0)``, ``P = diag(R, σ_a² I₂)``.
 
     The remaining points of the step are then sequential updates, which gives the exact
-    posterior under a flat prior on position and velocity.
+    posterior under a flat prior on position and velocity. With another ``measurement``
+    model, position and velocity come from its :meth:`~estimators.measurements.MeasurementModel.initial_state`
+    of the first point (``context``: its per-point entries ``[*B, P, k]``).
 
     Returns:
         ``state [*B, 6]``, ``covariance [*B, 6, 6]`` and ``used [*B, P]``, true at the point
         consumed by the initialisation.
     """
+    context = context or {}
     if mask.shape[-1] == 1:  # the first point is the only one: no gather needed
         used, z0, R0 = mask, z[..., 0, :], R[..., 0, :, :]
+        context0 = {k: v[..., 0, :] for k, v in context.items()}
     else:
         first = mask.to(torch.int8).argmax(-1)  # index of the first real point
         used = torch.nn.functional.one_hot(first, mask.shape[-1]).bool() & mask
         z0, R0 = la.select(z, first), la.select(R, first)
+        context0 = {k: la.select(v, first) for k, v in context.items()}
+    if measurement is not None:
+        z0, R0 = measurement.initial_state(z0, R0, context0)
     batch = z.shape[:-2]
     state = torch.cat([z0, z0.new_zeros(*batch, 2)], dim=-1)
     covariance = z.new_zeros(*batch, 6, 6)
@@ -134,15 +145,20 @@ def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: 
 
 
 class KalmanFilter(Estimator):
-    """Linear Kalman filter over the 6-D state with an injected motion model.
+    """Kalman filter over the 6-D state with injected motion and measurement models.
 
     Per step: on ``is_init`` start from the first real point (:func:`initial_estimate`),
     otherwise predict with ``F(dt)``, ``Q(dt)``; then one sequential update per remaining
     real point (Joseph form, Cholesky solves). A step with no real point is a pure
-    prediction. Writes the prior, posterior and innovation keys of the schema.
+    prediction. Writes the prior, posterior and innovation keys of the schema. With a
+    nonlinear measurement model (e.g. :class:`~estimators.measurements.RadarDetection`) the
+    update is linearised at each update's prior: an extended Kalman filter.
 
     Args:
         motion: the motion model (default: :class:`~estimators.motion.ConstantAcceleration`).
+        measurement: the measurement model (default:
+            :class:`~estimators.measurements.PositionVelocity`, ``z = (x, y, vx, vy)``, the
+            one the fused kernels compute); its context keys become inputs.
         initial_acceleration_std: prior std of the acceleration at a track's start (m/s²).
         validate: check each step's inputs.
         float64_fallback, compile, native: see :class:`~estimators.base.Estimator`.
@@ -167,6 +183,7 @@ class KalmanFilter(Estimator):
     def __init__(
         self,
         motion: MotionModel | None = None,
+        measurement: MeasurementModel | None = None,
         initial_acceleration_std: float = 3.0,
         validate: bool = True,
         float64_fallback: bool = True,
@@ -175,7 +192,16 @@ class KalmanFilter(Estimator):
     ) -> None:
         super().__init__(validate=validate, float64_fallback=float64_fallback, compile=compile, native=native)
         self.motion = motion if motion is not None else ConstantAcceleration()
+        self.set_measurement(measurement if measurement is not None else PositionVelocity())
         self.initial_acceleration_std = checked_initial_acceleration_std(initial_acceleration_std)
+
+    # The unscented filter's sigma points; None: the (extended) Kalman update.
+    sigma_points: SigmaPoints | None = None
+
+    def fast_paths_apply(self) -> bool:
+        """Whether the kernels and the dense path compute this filter's update: the default
+        measurement model, linear update."""
+        return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
 
     def initial_entries(self, z, R, mask, state) -> tuple[la.Vector, la.Matrix, Tensor]:
         """A track's start (entries) and the point it consumed; see :func:`initial_estimate`."""
@@ -188,23 +214,28 @@ class KalmanFilter(Estimator):
             la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
             self.motion.transition_entries(dt), self.motion.process_noise_entries(dt))
 
+    def _serves(self, tensors) -> bool:
+        return backends.native_serves(self, tensors, [self.motion, self.measurement], [self.motion.log_noise_std])
+
     def native_step(self, inputs, state):
-        if not backends.native_serves(self, [*inputs, *state.values()], [self.motion], [self.motion.log_noise_std]):
+        if not self._serves([*inputs, *state.values()]):
             return None
         return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
     def native_sequence(self, inputs, carry, wanted=None):
-        if not backends.native_serves(self, [*inputs, *carry.values()], [self.motion], [self.motion.log_noise_std]):
+        if not self._serves([*inputs, *carry.values()]):
             return None
         return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
-        if backends.implementation(self) is not KalmanFilter or self.compile:
+        if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
             return None
         return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
 
     def step(self, z, R, mask, dt, is_init, state):
+        if not self.fast_paths_apply():
+            return self.model_step(z, R, mask, dt, is_init, state)
         x, P, used = self.initial_entries(z, R, mask, state)
         if keys.POSTERIOR_STATE in state:
             safe_dt = torch.where(is_init, 1.0, dt)  # a new track's dt is meaningless
@@ -221,6 +252,71 @@ class KalmanFilter(Estimator):
             log_likelihoods.append(out["log_likelihood"])
         return schema_outputs(prior_state, prior_cov, la.pack(x, like=dt), la.pack(P, like=dt),
                               residuals, covariances, log_likelihoods, updates)
+
+    def model_step(self, z, R, mask, dt, is_init, state):
+        """The step for any measurement model on dense tensors (:mod:`estimators.updates`):
+        the EKF, or the UKF with :attr:`sigma_points`."""
+        context = {k: state[k] for k in self.measurement.context_keys}
+        x, P, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2, self.measurement, context)
+        if keys.POSTERIOR_STATE in state:
+            safe_dt = torch.where(is_init, 1.0, dt)
+            pred_x, pred_P = self.predict_entries(state, safe_dt)
+            starts = is_init[..., None]
+            x = torch.where(starts, x, la.pack(pred_x, like=dt))
+            P = torch.where(starts[..., None], P, la.pack(pred_P, like=dt))
+        prior_state, prior_cov = x, P
+        updates = mask & ~(used & is_init[..., None])
+        residuals, covariances, log_likelihoods = [], [], []
+        for point in range(z.shape[-2]):
+            out = measurement_update(x, P, z[..., point, :], R[..., point, :, :], updates[..., point], self.measurement,
+                                     {k: v[..., point, :] for k, v in context.items()}, self.sigma_points)
+            x, P = out["state"], out["covariance"]
+            residuals.append(out["residual"])
+            covariances.append(out["innovation_covariance"])
+            log_likelihoods.append(out["log_likelihood"])
+        return schema_outputs(prior_state, prior_cov, x, P, residuals, covariances, log_likelihoods, updates)
+
+
+class UnscentedKalmanFilter(KalmanFilter):
+    """Unscented Kalman filter: the update propagates sigma points of the prior through ``h``.
+
+    The motion models are linear, so the prediction is the Kalman filter's (the unscented
+    transform of a linear map is exact); each sequential update draws
+    :class:`~estimators.updates.SigmaPoints` from its own prior. Same schema and arguments
+    as :class:`KalmanFilter`, plus the sigma points' parameters.
+
+    Args:
+        motion, measurement, initial_acceleration_std, validate, float64_fallback, compile:
+            as in :class:`KalmanFilter`.
+        alpha, beta, kappa: van der Merwe's scaled sigma points (as filterpy's
+            ``MerweScaledSigmaPoints``).
+
+    Example:
+        >>> from estimators import UnscentedKalmanFilter, rollout
+        >>> from estimators.measurements import RadarDetection
+        >>> from estimators.testing import random_radar_sequence
+        >>> ukf = UnscentedKalmanFilter(measurement=RadarDetection())
+        >>> rollout(ukf, random_radar_sequence(batch=3, steps=10))["posterior", "state"].shape
+        torch.Size([3, 10, 6])
+    """
+
+    def __init__(
+        self,
+        motion: MotionModel | None = None,
+        measurement: MeasurementModel | None = None,
+        alpha: float = 0.5,
+        beta: float = 2.0,
+        kappa: float = 0.0,
+        initial_acceleration_std: float = 3.0,
+        validate: bool = True,
+        float64_fallback: bool = True,
+        compile: bool = False,
+    ) -> None:
+        super().__init__(motion, measurement, initial_acceleration_std, validate, float64_fallback, compile, native=False)
+        self.sigma_points = SigmaPoints(alpha, beta, kappa)
+
+    def extra_repr(self) -> str:
+        return repr(self.sigma_points)
 
 
 # The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.

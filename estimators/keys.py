@@ -1,7 +1,9 @@
 """The one schema every estimator reads and writes (see docs/design.md, "The schema").
 
 One step of a batch of tracks has batch dims ``[*B]``; a sequence has ``[*B, T]``.
-State is 6-D ``(x, y, vx, vy, ax, ay)``; a measurement point is 4-D ``(x, y, vx, vy)``.
+State is 6-D ``(x, y, vx, vy, ax, ay)``; a measurement point is 4-D ``(x, y, vx, vy)`` by
+default, or whatever the estimator's measurement model (:mod:`estimators.measurements`)
+says: ``n`` components, and its per-point context under ``("measurement", ...)`` keys.
 Every nested key lives here, once, as a constant; code never spells a key twice.
 
 Example:
@@ -31,13 +33,16 @@ ACCELERATION = slice(4, 6)
 OBSERVED = slice(0, MEASUREMENT_DIM)  # H = [I_4 0]: the measurement observes these states
 
 # --- inputs --------------------------------------------------------------------------
-MEASUREMENT_Z = ("measurement", "z")  # [*B, P, 4]
-MEASUREMENT_R = ("measurement", "R")  # [*B, P, 4, 4]
+MEASUREMENT_Z = ("measurement", "z")  # [*B, P, n] (n = 4 for the default model)
+MEASUREMENT_R = ("measurement", "R")  # [*B, P, n, n]
 MEASUREMENT_MASK = ("measurement", "mask")  # [*B, P] bool: which points are real
 # [*B] int, optional: how many velocity directions the step's points inform (0-2; a single
 # detection's Doppler informs the radial one only). A step's NIS has 2 + rank degrees of
 # freedom; absent means 2 (all of the 4-D measurement informative).
 MEASUREMENT_VELOCITY_RANK = ("measurement", "velocity_rank")
+# [*B, P, 3] the radar's pose (x, y, yaw) in the tracking frame, per point: the context of a
+# raw detection (estimators.measurements.RadarDetection).
+MEASUREMENT_SENSOR_POSE = ("measurement", "sensor_pose")
 DT = "dt"  # [*B] seconds since the track's previous step
 IS_INIT = "is_init"  # [*B, 1] bool: this step starts a track (torchrl's convention)
 
@@ -123,16 +128,23 @@ def step_input_spec(
     n_points: int,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
+    measurement=None,
 ) -> Composite:
-    """The spec of one step's inputs for ``batch_shape`` tracks with up to ``n_points`` points."""
+    """The spec of one step's inputs for ``batch_shape`` tracks with up to ``n_points`` points.
+
+    ``measurement`` (a :class:`~estimators.measurements.MeasurementModel`, default the 4-D
+    ``(x, y, vx, vy)``) sets the measurement's dimension and adds its context keys."""
     b = tuple(batch_shape)
+    n = MEASUREMENT_DIM if measurement is None else measurement.dim
+    context = {} if measurement is None else measurement.context_spec_shapes(b, n_points)
     return Composite(
         {
-            MEASUREMENT_Z: unbounded_spec((*b, n_points, MEASUREMENT_DIM), dtype, device),
-            MEASUREMENT_R: unbounded_spec((*b, n_points, MEASUREMENT_DIM, MEASUREMENT_DIM), dtype, device),
+            MEASUREMENT_Z: unbounded_spec((*b, n_points, n), dtype, device),
+            MEASUREMENT_R: unbounded_spec((*b, n_points, n, n), dtype, device),
             MEASUREMENT_MASK: binary_spec((*b, n_points), device),
             DT: unbounded_spec(b, dtype, device),
             IS_INIT: binary_spec((*b, 1), device),
+            **{key: unbounded_spec(shape, dtype, device) for key, shape in context.items()},
         },
         shape=torch.Size(b),
         device=device,
@@ -145,6 +157,7 @@ def output_spec(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
     state: Composite | dict | None = None,
+    measurement_dim: int = MEASUREMENT_DIM,
 ) -> Composite:
     """The spec of one step's outputs: the shared keys plus the estimator's own ``state``.
 
@@ -154,9 +167,10 @@ def output_spec(
         dtype: floating dtype of the estimator.
         device: where the tensors live.
         state: extra leaf specs keyed by nested key (the estimator's recurrent state).
+        measurement_dim: n, the dimension of a measurement (and so of each innovation).
     """
     b = tuple(batch_shape)
-    n, m = MEASUREMENT_DIM, STATE_DIM
+    n, m = measurement_dim, STATE_DIM
     leaves = {
         PRIOR_STATE: unbounded_spec((*b, m), dtype, device),
         PRIOR_COVARIANCE: unbounded_spec((*b, m, m), dtype, device),

@@ -88,3 +88,86 @@ def random_sequence(
         },
         batch_size=[batch, steps],
     )
+
+
+def random_radar_sequence(
+    batch: int = 8,
+    steps: int = 50,
+    n_points: int = 2,
+    dtype: torch.dtype = torch.float32,
+    seed: int = 0,
+    dt_range: tuple[float, float] = (0.05, 0.15),
+    distance_range: tuple[float, float] = (20.0, 50.0),
+    acceleration_increment_std: float = 0.5,
+    missed_probability: float = 0.1,
+    min_distance: float = 8.0,
+) -> TensorDict:
+    """Point targets seen by radars as raw detections (:class:`~estimators.measurements.RadarDetection`).
+
+    The truth is :func:`random_sequence`'s constant-acceleration motion, starting
+    ``distance_range`` metres from the origin (initial acceleration std 1 m/s² per axis);
+    tracks that come within ``min_distance`` of the origin (through the car) are drawn again;
+    each point comes from one of four sensors mounted at a car's corners (poses about the
+    origin, facing ±25° and ±85°) and is ``h(x) + v`` with a diagonal ``R`` of range std
+    0.1-0.3 m, azimuth std 0.5-2° and range-rate std 0.05-0.2 m/s. The sensor poses are the
+    ``("measurement", "sensor_pose")`` context.
+
+    Example:
+        >>> seq = random_radar_sequence(batch=2, steps=5)
+        >>> seq["measurement", "z"].shape, seq["measurement", "sensor_pose"].shape
+        (torch.Size([2, 5, 2, 3]), torch.Size([2, 5, 2, 3]))
+    """
+    import math
+
+    from estimators.measurements import SENSOR_POSE, RadarDetection, wrap_angle
+
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+    # Draw spare tracks, keep those that stay clear of the car.
+    draws = 4 * batch
+    dt = dt_range[0] + (dt_range[1] - dt_range[0]) * torch.rand(draws, steps, generator=g, dtype=f64)
+    F, Q = ConstantAcceleration(noise_std=acceleration_increment_std).double()(dt)
+    distance = distance_range[0] + (distance_range[1] - distance_range[0]) * torch.rand(draws, generator=g, dtype=f64)
+    bearing = 2 * math.pi * torch.rand(draws, generator=g, dtype=f64)
+    x = torch.cat([torch.stack([distance * bearing.cos(), distance * bearing.sin()], -1),
+                   3 * torch.randn(draws, 2, generator=g, dtype=f64), torch.randn(draws, 2, generator=g, dtype=f64)], -1)
+    truth = []
+    for t in range(steps):
+        if t > 0:
+            noise = torch.linalg.cholesky(Q[:, t] + 1e-12 * torch.eye(6, dtype=f64)) @ torch.randn(draws, 6, 1, generator=g, dtype=f64)
+            x = (F[:, t] @ x[..., None])[..., 0] + noise[..., 0]
+        truth.append(x)
+    truth = torch.stack(truth, 1)
+    clear = (truth[..., :2].norm(dim=-1).amin(-1) >= min_distance).nonzero()[:batch, 0]
+    if len(clear) < batch:
+        raise ValueError(f"min_distance {min_distance} m: too few tracks stay that far away; lower it or widen distance_range")
+    truth, dt = truth[clear], dt[clear]
+    mountings = torch.tensor([[3.7, -0.9, -1.48], [3.9, -0.7, -0.44], [3.9, 0.7, 0.44], [3.7, 0.9, 1.48]], dtype=f64)
+    pose = mountings[torch.randint(0, 4, (batch, steps, n_points), generator=g)]
+    stds = torch.stack([0.1 + 0.2 * torch.rand(batch, steps, n_points, generator=g, dtype=f64),
+                        math.radians(0.5) + math.radians(1.5) * torch.rand(batch, steps, n_points, generator=g, dtype=f64),
+                        0.05 + 0.15 * torch.rand(batch, steps, n_points, generator=g, dtype=f64)], -1)
+    R = torch.diag_embed(stds**2)
+    clean = RadarDetection().h(truth[:, :, None, :].expand(batch, steps, n_points, 6), {SENSOR_POSE: pose})
+    z = clean + stds * torch.randn(batch, steps, n_points, 3, generator=g, dtype=f64)
+    z[..., 1] = wrap_angle(z[..., 1])
+    mask = torch.rand(batch, steps, n_points, generator=g) < 0.7
+    mask[..., 0] = torch.rand(batch, steps, generator=g) >= missed_probability
+    mask[:, 0, 0] = True
+    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    dt[:, 0] = 0.0
+    return TensorDict(
+        {
+            keys.MEASUREMENT_Z: z.to(dtype),
+            keys.MEASUREMENT_R: R.to(dtype),
+            keys.MEASUREMENT_MASK: mask,
+            SENSOR_POSE: pose.to(dtype),
+            keys.DT: dt.to(dtype),
+            keys.IS_INIT: is_init,
+            keys.TARGET_STATE: truth.to(dtype),
+            keys.TARGET_MASK: torch.ones(batch, steps, 6, dtype=torch.bool),
+            keys.TARGET_RANGE: truth[..., :2].norm(dim=-1).to(dtype),
+        },
+        batch_size=[batch, steps],
+    )

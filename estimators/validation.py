@@ -22,40 +22,49 @@ def _fail(key, message: str):
     raise ValueError(f"key {key!r}: {message}")
 
 
-def check_step_inputs(td: TensorDictBase, state_keys: Sequence = ()) -> None:
+def check_step_inputs(td: TensorDictBase, state_keys: Sequence = (), measurement=None) -> None:
     """Raise ``ValueError`` naming the key if one step's inputs break the schema.
 
     Checks presence, shapes and dtypes of the step keys; finite ``z`` at real points; a
     symmetric positive definite ``R`` at real points; ``dt > 0`` and finite on steps that
     continue a track with a point (``>= 0`` on steps without one: padding, a pure
     prediction); at least one real point on steps that do; and, where any track
-    continues, the estimator's recurrent ``state_keys`` from the previous step.
+    continues, the estimator's recurrent ``state_keys`` from the previous step. With a
+    ``measurement`` model, ``z`` has its dimension and its context keys must be present,
+    ``[*B, P, k]`` and finite at real points.
     """
+    n = keys.MEASUREMENT_DIM if measurement is None else measurement.dim
     for key in keys.STEP_INPUT_KEYS:
         if td.get(key, None) is None:
             _fail(key, f"missing; one step needs {[k for k in keys.STEP_INPUT_KEYS]}")
     z, R, mask = td.get(keys.MEASUREMENT_Z), td.get(keys.MEASUREMENT_R), td.get(keys.MEASUREMENT_MASK)
     dt, is_init = td.get(keys.DT), td.get(keys.IS_INIT)
-    if z.ndim < 2 or z.shape[-1] != keys.MEASUREMENT_DIM:
-        _fail(keys.MEASUREMENT_Z, f"shape {tuple(z.shape)}, expected [*B, P, {keys.MEASUREMENT_DIM}]")
+    if z.ndim < 2 or z.shape[-1] != n:
+        model = "" if measurement is None else f" ({type(measurement).__name__}: {', '.join(measurement.names)})"
+        _fail(keys.MEASUREMENT_Z, f"shape {tuple(z.shape)}, expected [*B, P, {n}]{model}")
     batch, n_points = z.shape[:-2], z.shape[-2]
     if z.dtype not in SUPPORTED_DTYPES:
         _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected one of {[str(d) for d in SUPPORTED_DTYPES]}: the filters "
               "factorise covariances, which half precision cannot hold; cast the inputs (e.g. td.float())")
     expected = {
-        keys.MEASUREMENT_R: ((*batch, n_points, 4, 4), z.dtype),
+        keys.MEASUREMENT_R: ((*batch, n_points, n, n), z.dtype),
         keys.MEASUREMENT_MASK: ((*batch, n_points), torch.bool),
         keys.DT: (tuple(batch), z.dtype),
         keys.IS_INIT: ((*batch, 1), torch.bool),
     }
+    for key, shape in (measurement.context_spec_shapes(batch, n_points).items() if measurement is not None else ()):
+        if td.get(key, None) is None:
+            _fail(key, f"missing; {type(measurement).__name__} needs it per point, shape {shape}")
+        expected[key] = (shape, z.dtype)
     for key, (shape, dtype) in expected.items():
         value = td.get(key)
         if tuple(value.shape) != tuple(shape):
             _fail(key, f"shape {tuple(value.shape)}, expected {tuple(shape)} (z has {tuple(z.shape)})")
         if value.dtype != dtype:
             _fail(key, f"dtype {value.dtype}, expected {dtype}")
-    if not torch.isfinite(z[mask]).all():
-        _fail(keys.MEASUREMENT_Z, "non-finite value at a real (unmasked) point")
+    for key in (keys.MEASUREMENT_Z, *(measurement.context_keys if measurement is not None else ())):
+        if not torch.isfinite(td.get(key)[mask]).all():
+            _fail(key, "non-finite value at a real (unmasked) point")
     real_R = R[mask]
     if real_R.numel():
         if not torch.isfinite(real_R).all():
