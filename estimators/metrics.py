@@ -11,7 +11,10 @@ NIS is per step, after the step's updates: the step's points fused by their info
 linear filter) against the prior, ``ν = z̄ − H x⁻``, ``S = H P⁻ Hᵀ + R̄``, judged with the
 degrees of freedom the measurement informs (``2 + velocity_rank``: a single detection's
 Doppler leaves the tangential velocity uninformed). The per-update NIS of each sequential
-update is kept as ``nis_update_*``.
+update is kept as ``nis_update_*``. With a measurement model other than ``(x, y, vx, vy)``
+(raw detections, positions; :mod:`estimators.measurements`) the step's NIS is the sum of its
+updates' NIS, with ``n`` degrees of freedom per update: sequential innovations are
+independent under a correct model.
 
 Everything is masked: padded steps (``step_mask``), unknown target components
 (``("target", "mask")``), covariance entries the estimator does not know
@@ -169,13 +172,22 @@ class EstimationMetrics(Metric):
         residual = td.get(keys.INNOVATION_RESIDUAL).to(f64)
         innovation_cov = td.get(keys.INNOVATION_COVARIANCE).to(f64)
         updated = td.get(keys.INNOVATION_MASK).bool() & step_mask[..., None]
-        eye4 = torch.eye(4, dtype=f64, device=td.device)
-        nis_update, _, update_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye4))
-        self._accumulate("nis_update", nis_update, updated & update_positive, (updated & ~update_positive).sum(), self.interval)
+        n = residual.shape[-1]
+        eye = torch.eye(n, dtype=f64, device=td.device)
+        nis_update, _, update_positive = mahalanobis(residual, torch.where(updated[..., None, None], innovation_cov, eye))
+        self._accumulate("nis_update", nis_update, updated & update_positive, (updated & ~update_positive).sum(),
+                         self._interval(n))
 
         # Per-step NIS: the step's updated points fused into one measurement, against the prior
-        # (needs the measurement and the prior beside the outputs; left out where absent).
-        if td.get(keys.MEASUREMENT_Z, None) is not None and td.get(keys.PRIOR_STATE, None) is not None:
+        # (needs the measurement and the prior beside the outputs; left out where absent). A
+        # measurement other than (x, y, vx, vy) cannot be fused linearly: there the step's NIS
+        # is the sum of its sequential updates' (independent innovations: n per update dof).
+        if n != keys.MEASUREMENT_DIM:
+            counted_updates = updated & update_positive
+            nis = torch.where(counted_updates, nis_update, 0.0).sum(-1)
+            nis_ok = (updated == counted_updates).all(-1)
+            dof = (n * counted_updates.sum(-1)).to(f64)
+        elif td.get(keys.MEASUREMENT_Z, None) is not None and td.get(keys.PRIOR_STATE, None) is not None:
             nis, nis_ok, dof = step_nis(td, updated)
         else:
             nis = dof = torch.zeros(batch, dtype=f64, device=td.device)
@@ -186,7 +198,8 @@ class EstimationMetrics(Metric):
         self._accumulate("nis", nis, nis_valid & nis_ok, (nis_valid & ~nis_ok).sum(), None)
         counted = nis_valid & nis_ok & torch.isfinite(nis)
         self.nis_dof_sum.add_(dof[counted].sum())
-        for d, (lo, hi) in self.intervals.items():
+        for d in dof[counted].unique().tolist():
+            lo, hi = self._interval(int(d))
             self.nis_inside.add_((counted & (dof == d) & (nis >= lo) & (nis <= hi)).sum())
 
         if self.keep_traces:
@@ -196,6 +209,12 @@ class EstimationMetrics(Metric):
             self.trace_nees.append(torch.where(nees_valid & positive, nees, nan)[step_mask])
             self.trace_nis.append(torch.where(counted, nis, nan)[step_mask])
             self.trace_log_volume.append(torch.where(volume_valid & positive, log_volume, nan)[step_mask])
+
+    def _interval(self, dof: int) -> tuple[float, float]:
+        """The two-sided χ² interval of ``dof`` degrees of freedom (cached)."""
+        if dof not in self.intervals:
+            self.intervals[dof] = chi2_interval(dof, self.probability)
+        return self.intervals[dof]
 
     def _accumulate(self, name: str, values: Tensor, valid: Tensor, failed: Tensor, interval) -> None:
         # A covariance with NaN entries factorises "successfully" into NaNs: count it as failed.

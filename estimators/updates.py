@@ -35,9 +35,9 @@ def _symmetric(matrix: Tensor) -> Tensor:
     return 0.5 * (matrix + matrix.mT)
 
 
-def _gaussian_update(state, covariance, z, R, valid, measurement, predicted, cross, innovation_covariance):
+def _gaussian_update(state, z, measurement, predicted, cross, innovation_covariance):
     """The shared tail: gain ``K = C S⁻¹`` from the state-measurement cross covariance ``C``,
-    then the posterior given ``posterior_covariance(K)``; Cholesky solves, no inverse."""
+    the posterior mean and the log-likelihood; Cholesky solves, no inverse."""
     cholesky = torch.linalg.cholesky_ex(innovation_covariance).L
     gain = torch.cholesky_solve(cross.mT, cholesky).mT  # K = C S⁻¹ (S symmetric)
     residual = measurement.residual(z, predicted)
@@ -81,8 +81,7 @@ def linearised_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, v
     H = measurement.jacobian(state, context)
     cross = covariance @ H.mT  # P Hᵀ
     innovation_covariance = _symmetric(H @ cross + R)
-    gain, residual, new_state, log_likelihood = _gaussian_update(
-        state, covariance, z, R, valid, measurement, predicted, cross, innovation_covariance)
+    gain, residual, new_state, log_likelihood = _gaussian_update(state, z, measurement, predicted, cross, innovation_covariance)
     identity_minus_kh = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device) - gain @ H
     new_covariance = identity_minus_kh @ covariance @ identity_minus_kh.mT + gain @ R @ gain.mT
     return _finish(state, covariance, valid, new_state, new_covariance, predicted, residual, innovation_covariance,
@@ -170,8 +169,7 @@ def unscented_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, va
     weighted = cov_weights[:, None] * spread
     innovation_covariance = _symmetric(weighted.mT @ spread + R)
     cross = (cov_weights[:, None] * deviation).mT @ spread
-    gain, residual, new_state, log_likelihood = _gaussian_update(
-        state, covariance, z, R, valid, measurement, predicted, cross, innovation_covariance)
+    gain, residual, new_state, log_likelihood = _gaussian_update(state, z, measurement, predicted, cross, innovation_covariance)
     new_covariance = covariance - gain @ innovation_covariance @ gain.mT
     return _finish(state, covariance, valid, new_state, new_covariance, predicted, residual, innovation_covariance,
                    log_likelihood)

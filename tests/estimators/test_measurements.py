@@ -359,3 +359,24 @@ def test_single_step_scan_by_scan_equals_rollout():
         state = out.select(*ukf.state_keys)
         torch.testing.assert_close(out[keys.POSTERIOR_STATE], whole[keys.POSTERIOR_STATE][:, t])
     assert isinstance(out, TensorDict)
+
+
+def test_nis_of_raw_detections_matches_its_degrees_of_freedom():
+    """The metric's NIS for a 3-D measurement: per update χ²(3); per step the sum over its
+    updates, χ²(3k). A correctly specified EKF meets both; a misspecified R does not."""
+    from estimators.metrics import EstimationMetrics
+
+    seq = random_radar_sequence(batch=600, steps=40, n_points=2, dtype=torch.float64, seed=13)
+    results = []
+    for scale in (1.0, 0.25):
+        claimed = seq.clone()
+        claimed.set(keys.MEASUREMENT_R, seq[keys.MEASUREMENT_R] * scale)
+        metric = EstimationMetrics()
+        out = rollout(KalmanFilter(ConstantAcceleration(0.5), RadarDetection(), 1.0).double(), claimed)
+        metric.update(claimed.update(out)[:, 10:])
+        results.append(metric.compute())
+    right, wrong = results
+    assert right["nis_update_mean"] == pytest.approx(3.0, rel=0.05)
+    assert right["nis_mean"] == pytest.approx(right["nis_dof_mean"], rel=0.05)
+    assert 3.0 < right["nis_dof_mean"] < 6.0  # one or two detections a step
+    assert wrong["nis_update_mean"] > 4.0
