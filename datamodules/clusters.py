@@ -29,12 +29,25 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from datamodules import schema
 from estimators import keys
 
-# Parquet column -> (schema key, trailing shape per step)
-COLUMNS = {
-    "z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.MEASUREMENT_DIM)),
-    "R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.MEASUREMENT_DIM, schema.MEASUREMENT_DIM)),
-    "point_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
-    "velocity_rank": (keys.MEASUREMENT_VELOCITY_RANK, ()),
+# Parquet column -> (schema key, trailing shape per step), for each form of the measurement:
+# "cartesian", the converter's (x, y, vx, vy) pre-fit (estimators.measurements.PositionVelocity),
+# or "detections", the selected raw radar detections (RadarDetection).
+MEASUREMENT_COLUMNS = {
+    "cartesian": {
+        "z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.MEASUREMENT_DIM)),
+        "R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.MEASUREMENT_DIM, schema.MEASUREMENT_DIM)),
+        "point_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
+        "velocity_rank": (keys.MEASUREMENT_VELOCITY_RANK, ()),
+    },
+    "detections": {
+        "detection_z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.DETECTION_DIM)),
+        "detection_R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.DETECTION_DIM, schema.DETECTION_DIM)),
+        "detection_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
+        "sensor_pose": (keys.MEASUREMENT_SENSOR_POSE, (schema.MAX_POINTS, schema.SENSOR_POSE_DIM)),
+    },
+}
+MEASUREMENT_DIMS = {"cartesian": schema.MEASUREMENT_DIM, "detections": schema.DETECTION_DIM}
+COMMON_COLUMNS = {
     "dt": (keys.DT, ()),
     "is_init": (keys.IS_INIT, (1,)),
     "step_mask": (keys.STEP_MASK, ()),
@@ -47,7 +60,17 @@ COLUMNS = {
     "manoeuvre": (("meta", "manoeuvre"), ()),
     "sensor_id": (("meta", "sensor_id"), ()),
 }
-FLOAT_COLUMNS = ("z", "R", "dt", "target_state", "target_range")
+
+
+def columns_for(measurement: str = "cartesian") -> dict:
+    """Parquet column -> (schema key, trailing shape) of the batches for ``measurement``."""
+    if measurement not in MEASUREMENT_COLUMNS:
+        raise ValueError(f"measurement: {measurement!r}, expected one of {sorted(MEASUREMENT_COLUMNS)}")
+    return {**MEASUREMENT_COLUMNS[measurement], **COMMON_COLUMNS}
+
+
+COLUMNS = columns_for("cartesian")
+FLOAT_COLUMNS = ("z", "R", "detection_z", "detection_R", "sensor_pose", "dt", "target_state", "target_range")
 # The recipes' data path: the only one prepare_data may fill with the synthetic default.
 DEFAULT_PATH = "data/clusters"
 
@@ -95,7 +118,7 @@ def check_file_schema(root: str, file: str) -> None:
             found = pq.read_schema(f)
     except (pa.ArrowInvalid, OSError) as err:
         raise ValueError(f"{file}: not a readable Parquet file ({err}); reconvert the dataset") from None
-    for name in COLUMNS:
+    for name in {**COLUMNS, **MEASUREMENT_COLUMNS["detections"]}:
         expected = schema.SCHEMA.field(name).type
         if name not in found.names:
             raise ValueError(f"{file}: field {name!r} missing; expected {expected} (schema version {schema.SCHEMA_VERSION})")
@@ -142,11 +165,12 @@ def _windows_of(table: pa.Table, file: str, window: int) -> dict[str, np.ndarray
     return out
 
 
-def as_tensordict(columns: dict[str, np.ndarray], batch_size: tuple[int, int], dtype: torch.dtype) -> TensorDict:
+def as_tensordict(columns: dict[str, np.ndarray], batch_size: tuple[int, int], dtype: torch.dtype,
+                  measurement: str = "cartesian") -> TensorDict:
     """``[B, T]`` numpy arrays by Parquet column -> the schema's TensorDict (floats in ``dtype``,
-    small integers widened to int64)."""
+    small integers widened to int64), with the ``measurement`` form's columns as the measurement."""
     fields = {}
-    for name, (key, shape) in COLUMNS.items():
+    for name, (key, shape) in columns_for(measurement).items():
         tensor = torch.from_numpy(np.ascontiguousarray(columns[name].reshape(tuple(batch_size) + shape)))
         if name in FLOAT_COLUMNS:
             tensor = tensor.to(dtype)
@@ -180,6 +204,8 @@ class ClusterWindows(IterableDataset):
             length, the batches this process's DataLoader yields, so progress bars know their
             total and Lightning's fractional ``limit_*_batches`` work.
         num_workers: the DataLoader's workers (each batches its own shard), for the length.
+        measurement: ``cartesian`` (the (x, y, vx, vy) pre-fit) or ``detections`` (the raw
+            radar detections and their sensors' poses).
 
     Example:
         >>> ds = ClusterWindows("clusters", "validation", window=100, batch_size=8)  # doctest: +SKIP
@@ -189,8 +215,10 @@ class ClusterWindows(IterableDataset):
 
     def __init__(self, root: str, split: str, window: int, batch_size: int, shuffle: bool = False,
                  shuffle_buffer: int = 1024, seed: int = 0, total_windows: int | None = None,
-                 dtype: torch.dtype = torch.float32, n_windows: int | None = None, num_workers: int = 0) -> None:
+                 dtype: torch.dtype = torch.float32, n_windows: int | None = None, num_workers: int = 0,
+                 measurement: str = "cartesian") -> None:
         super().__init__()
+        self.columns, self.measurement = columns_for(measurement), measurement
         self.n_windows, self.num_workers = n_windows, num_workers
         self.root, self.split, self.window, self.batch_size = root, split, window, batch_size
         self.shuffle, self.shuffle_buffer, self.seed = shuffle, shuffle_buffer, seed
@@ -234,7 +262,7 @@ class ClusterWindows(IterableDataset):
         counter = 0
         for file in files:
             with fs.open_input_file(file) as f:
-                table = pq.read_table(f, columns=list(COLUMNS))
+                table = pq.read_table(f, columns=list(self.columns))
             arrays = _windows_of(table, file, self.window)
             n = len(arrays["window_id"])
             first = (shard_id - counter) % n_shards
@@ -275,8 +303,8 @@ class ClusterWindows(IterableDataset):
 
     def collate(self, items: Sequence[tuple[dict, int]]) -> TensorDict:
         """Stack windows into a ``[B, K]`` TensorDict with the schema's keys."""
-        columns = {name: np.stack([arrays[name][index] for arrays, index in items]) for name in COLUMNS}
-        return as_tensordict(columns, (len(items), self.window), self.dtype)
+        columns = {name: np.stack([arrays[name][index] for arrays, index in items]) for name in self.columns}
+        return as_tensordict(columns, (len(items), self.window), self.dtype, self.measurement)
 
 
 class RadarClusterDataModule(L.LightningDataModule):
@@ -303,6 +331,11 @@ class RadarClusterDataModule(L.LightningDataModule):
         predict_split: the split ``predict`` writes estimates for.
         pin_memory: pin batches for fast host-to-GPU copies.
         precision: ``float32`` or ``float64`` batches.
+        measurement: what the batches' measurement is: ``cartesian``, the converter's
+            ``(x, y, vx, vy)`` pre-fit (for estimators with the default measurement model), or
+            ``detections``, the selected raw detections (range, azimuth, compensated Doppler,
+            with ``("measurement", "sensor_pose")``; for estimators built with
+            :class:`~estimators.measurements.RadarDetection`). Both come from one conversion.
 
     Example:
         >>> dm = RadarClusterDataModule("clusters", preset="smoke")  # doctest: +SKIP
@@ -326,8 +359,11 @@ class RadarClusterDataModule(L.LightningDataModule):
         predict_split: str = "validation",
         pin_memory: bool = True,
         precision: str = "float32",
+        measurement: str = "cartesian",
     ) -> None:
         super().__init__()
+        columns_for(measurement)  # a clear error for an unknown form
+        self.measurement = measurement
         if precision not in ("float32", "float64"):
             raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
         if batch_size < 1:
@@ -380,7 +416,7 @@ class RadarClusterDataModule(L.LightningDataModule):
 
     @property
     def measurement_dim(self) -> int:
-        return schema.MEASUREMENT_DIM
+        return MEASUREMENT_DIMS[self.measurement]
 
     @property
     def state_dim(self) -> int:
@@ -395,7 +431,8 @@ class RadarClusterDataModule(L.LightningDataModule):
         total = self.manifest["splits"][split]["windows"] if train else None
         dataset = ClusterWindows(self.path, split, self.window, self.batch_size, shuffle=train,
                                  shuffle_buffer=self.shuffle_buffer, seed=self.seed, total_windows=total, dtype=self.dtype,
-                                 n_windows=self.manifest["splits"][split]["windows"], num_workers=self.num_workers)
+                                 n_windows=self.manifest["splits"][split]["windows"], num_workers=self.num_workers,
+                                 measurement=self.measurement)
         return DataLoader(dataset, batch_size=None, collate_fn=_already_batched, num_workers=self.num_workers,
                           pin_memory=self.pin_memory and torch.cuda.is_available(),
                           persistent_workers=False)
@@ -414,7 +451,8 @@ class RadarClusterDataModule(L.LightningDataModule):
         return self._loader(self.predict_split, train=False)
 
 
-def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32, gap_dt: float = 0.05) -> TensorDict:
+def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32, gap_dt: float = 0.05,
+                      measurement: str = "cartesian") -> TensorDict:
     """Every track of a split as one continuous sequence: its windows joined end to end.
 
     The paper evaluates its drives as one continuous track each, while the converted windows
@@ -422,6 +460,7 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     ``[n_tracks, T_max]`` sequence that starts once (``is_init`` at its first step only), with
     ``dt`` from the timestamps across window boundaries. Shorter tracks are padded at the end
     with ``step_mask`` false (no points, ``dt = gap_dt``: pure predictions nothing counts).
+    ``measurement`` as in :class:`RadarClusterDataModule`.
 
     Example:
         >>> tracks = continuous_tracks("clusters", "eight")  # doctest: +SKIP
@@ -429,10 +468,11 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
         torch.Size([1, 1900])
     """
     fs, _ = filesystem(root)
+    wanted = columns_for(measurement)
     parts = []
     for file in split_files(root, split):
         with fs.open_input_file(file) as f:
-            table = pq.read_table(f, columns=[*COLUMNS, "sequence", "track_id"])
+            table = pq.read_table(f, columns=[*wanted, "sequence", "track_id"])
         arrays = schema.as_arrays(table)
         track = np.char.add(np.asarray(arrays.pop("sequence"), dtype=str), np.char.add("/", np.asarray(arrays.pop("track_id"), dtype=str)))
         real = arrays["step_mask"]
@@ -448,10 +488,10 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     position = np.arange(len(index)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     n, steps = len(names), int(lengths.max())
     columns = {}
-    for name in COLUMNS:
+    for name in wanted:
         value = arrays[name]
         out = np.empty((n, steps) + value.shape[1:], dtype=value.dtype)
-        out[...] = np.eye(4) if name == "R" else 0
+        out[...] = np.eye(value.shape[-1]) if name in ("R", "detection_R") else 0
         out[index, position] = value
         columns[name] = out
     dt = np.full((n, steps), gap_dt)
@@ -460,4 +500,4 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     dt[:, 0] = 0.0
     columns["dt"] = dt
     columns["is_init"] = np.broadcast_to(np.arange(steps)[None, :] == 0, (n, steps))
-    return as_tensordict(columns, (n, steps), dtype)
+    return as_tensordict(columns, (n, steps), dtype, measurement)

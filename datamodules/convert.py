@@ -9,7 +9,9 @@ Per sequence (in parallel over sequences, one sequence in memory per worker):
    covariance (:mod:`datamodules.selection`); the step's fused measurement (mean of the
    raw points, the fitted velocity) and its covariance: polar sensor noise, the contour
    offset, the rotation term; by default each of the b points carries b times it, so the
-   b sequential updates count the step's information once (``point_covariance``);
+   b sequential updates count the step's information once (``point_covariance``); beside
+   it, the selected raw points as radar detections (range, azimuth, compensated Doppler,
+   the sensor's pose, their noise: ``detection_*`` columns, :func:`_raw_detections`);
 5. targets from the simulator's ground truth where it exists (linear interpolation of
    the 100 Hz samples at the scan timestamp), else the cluster centroid (position only);
    ``targets="centroid"`` uses the centroid on train and validation even where truth exists;
@@ -293,6 +295,8 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     R[:, :, 1, 0] = R[:, :, 0, 1]
     # Unused slots get R = I so a batched Cholesky never meets a zero matrix.
     R[~point_mask] = np.eye(4)
+    detection = _raw_detections(options, radar, rows, chosen, index, n_raw, counts, vr, rng_, azimuth_std, mounts, sensor,
+                                (ego_x, ego_y, ego_yaw))
 
     # Targets: ground truth where it exists, else the centroid (position only).
     step_time = seq.scenes.timestamp[c_scene]
@@ -373,7 +377,11 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
         "is_init": row_step == 0, "step_mask": real,
         "n_points": take(n_points, 0).astype(np.int8), "cluster_size": take(counts, 0).astype(np.int16),
         "z": take(z, 0.0).astype(np.float32), "R": take(R, eye).astype(np.float32),
-        "point_mask": take(point_mask, False), "target_state": take(target, 0.0).astype(np.float32),
+        "point_mask": take(point_mask, False),
+        "detection_z": take(detection["z"], 0.0).astype(np.float32),
+        "detection_R": take(detection["R"], np.eye(3)).astype(np.float32),
+        "detection_mask": take(detection["mask"], False), "sensor_pose": take(detection["pose"], 0.0).astype(np.float32),
+        "target_state": take(target, 0.0).astype(np.float32),
         "target_mask": take(target_mask, False), "target_range": take(target_range, 0.0).astype(np.float32),
         "target_source": take(source, schema.TARGET_NONE), "manoeuvre": take(manoeuvre, -1),
         "velocity_rank": take(fit.rank if fit else np.zeros(0, np.int8), 0),
@@ -397,6 +405,47 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
         b"kalmanbench.params": options.fingerprint().encode(),
     })
     return table, stats
+
+
+def _raw_detections(options: ConvertOptions, radar: dict, rows, chosen, index, n_raw, counts, vr, range_, azimuth_std,
+                    mounts, sensor, ego) -> dict:
+    """The selected raw points as radar detections: ``z = (range, azimuth, compensated Doppler)``
+    in the detecting sensor's frame, that sensor's pose in the tracking frame, and ``R``.
+
+    ``R`` is diagonal: the sensor's range and azimuth noise plus the contour offset (the
+    detections lie on the visible contour, not at the centre), and the Doppler noise plus the
+    cluster's Doppler spread (wheels, rotation). The offset is common to the step's b points:
+    with ``point_covariance="fused"`` each carries b times its share, so the b sequential
+    updates count it once (``"independent"``: once per point, the naive reading).
+    """
+    n_clusters = len(chosen)
+    z = np.zeros((n_clusters, MAX_POINTS, 3))
+    R = np.broadcast_to(np.eye(3), (n_clusters, MAX_POINTS, 3, 3)).copy()
+    pose = np.zeros((n_clusters, MAX_POINTS, 3))
+    mask = np.zeros((n_clusters, MAX_POINTS), bool)
+    if n_clusters == 0:
+        return {"z": z, "R": R, "pose": pose, "mask": mask}
+    mount = mounts[sensor - 1]  # [detections, 3]: x, y, yaw in the car frame
+    if options.frame == "sequence":  # the sensor's pose moves with the car
+        ego_x, ego_y, ego_yaw = (np.repeat(e, counts) for e in ego)
+        c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+        sensor_pose = np.stack([ego_x + c * mount[:, 0] - s * mount[:, 1], ego_y + s * mount[:, 0] + c * mount[:, 1],
+                                geometry.wrap_angle(ego_yaw + mount[:, 2])], -1)
+    else:
+        sensor_pose = mount
+    raw = np.stack([range_, radar["azimuth_sc"][rows], vr], -1)
+    share = (n_raw if options.point_covariance == "fused" else np.ones_like(n_raw)).astype(np.float64)[:, None]
+    variance = np.stack([
+        np.broadcast_to(options.noise.range_std**2 + share * options.offset_variance, index.shape),
+        azimuth_std[index] ** 2 + share * options.offset_variance / np.maximum(range_[index], 0.1) ** 2,
+        np.full(index.shape, options.noise.doppler_std**2 + options.doppler_spread_std**2),
+    ], -1)
+    slots = slice(0, chosen.shape[1])
+    mask[:, slots] = chosen
+    z[:, slots] = np.where(chosen[..., None], raw[index], 0.0)
+    pose[:, slots] = np.where(chosen[..., None], sensor_pose[index], 0.0)
+    R[:, slots] = np.where(chosen[..., None, None], variance[..., :, None] * np.eye(3), np.eye(3))
+    return {"z": z, "R": R, "pose": pose, "mask": mask}
 
 
 def _sequence_file(dst: Path, split: str, name: str) -> Path:

@@ -18,9 +18,11 @@ import pyarrow.parquet as pq
 
 from datamodules.selection import MAX_POINTS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the raw detections (detection_z, detection_R, detection_mask, sensor_pose)
 STATE_DIM = 6
 MEASUREMENT_DIM = 4
+DETECTION_DIM = 3  # range, azimuth, compensated Doppler (estimators.measurements.RadarDetection)
+SENSOR_POSE_DIM = 3  # x, y, yaw of the detecting radar in the tracking frame
 SPLITS = ("train", "validation", "eight", "follow")
 
 TARGET_NONE, TARGET_GROUND_TRUTH, TARGET_CENTROID = 0, 1, 2
@@ -45,6 +47,10 @@ SCHEMA = pa.schema([
     ("z", _fsl(pa.float32(), MAX_POINTS * MEASUREMENT_DIM)),
     ("R", _fsl(pa.float32(), MAX_POINTS * MEASUREMENT_DIM * MEASUREMENT_DIM)),
     ("point_mask", _fsl(pa.bool_(), MAX_POINTS)),
+    ("detection_z", _fsl(pa.float32(), MAX_POINTS * DETECTION_DIM)),
+    ("detection_R", _fsl(pa.float32(), MAX_POINTS * DETECTION_DIM * DETECTION_DIM)),
+    ("detection_mask", _fsl(pa.bool_(), MAX_POINTS)),
+    ("sensor_pose", _fsl(pa.float32(), MAX_POINTS * SENSOR_POSE_DIM)),
     ("target_state", _fsl(pa.float32(), STATE_DIM)),
     ("target_mask", _fsl(pa.bool_(), STATE_DIM)),
     ("target_range", pa.float32()),
@@ -110,7 +116,9 @@ def as_arrays(table: pa.Table) -> dict[str, np.ndarray]:
         (500300, 4, 4, 4)
     """
     shapes = {"z": (MAX_POINTS, MEASUREMENT_DIM), "R": (MAX_POINTS, MEASUREMENT_DIM, MEASUREMENT_DIM),
-              "point_mask": (MAX_POINTS,), "target_state": (STATE_DIM,), "target_mask": (STATE_DIM,)}
+              "point_mask": (MAX_POINTS,), "target_state": (STATE_DIM,), "target_mask": (STATE_DIM,),
+              "detection_z": (MAX_POINTS, DETECTION_DIM), "detection_R": (MAX_POINTS, DETECTION_DIM, DETECTION_DIM),
+              "detection_mask": (MAX_POINTS,), "sensor_pose": (MAX_POINTS, SENSOR_POSE_DIM)}
     out = {}
     for name in table.column_names:
         column = table.column(name).combine_chunks()

@@ -31,6 +31,7 @@ MEASUREMENT = "Measurement"
 SCENE_SPLITS = {"eight": "eight_continuous", "follow": "follow_continuous"}
 HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", "calibration"
 EXTRA = "KalmanNet (centre targets)"
+DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")  # recipes.study's rows on raw detections
 
 
 def step_arrays(out: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -39,6 +40,8 @@ def step_arrays(out: TensorDictBase) -> dict[str, torch.Tensor]:
     real = out.get(keys.STEP_MASK)
     fused, _, has_points = fused_measurement(out.get(keys.MEASUREMENT_Z).double(), out.get(keys.MEASUREMENT_R).double(),
                                              out.get(keys.MEASUREMENT_MASK))
+    if fused.shape[-1] != keys.MEASUREMENT_DIM:  # raw detections are polar: no Cartesian cluster mean to plot
+        has_points = torch.zeros_like(has_points)
     prior = out.get(keys.PRIOR_COVARIANCE).double()[..., PV, PV]
     _, log_prior, ok = mahalanobis(torch.zeros_like(prior[..., 0]), torch.nan_to_num(prior))
     return {
@@ -297,6 +300,19 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "The measurement row's position NEES would be 2 if R described its error; its mean error is the part of the "
                   "contour offset that does not average out (the offset is also correlated in time, which no white R can say).",
                   "", table_bias(results, splits), ""]
+    detection_rows = [n for n in DETECTION_ROWS if n in results]
+    if detection_rows:
+        lines += ["## Without the pre-fit: the filters on the raw radar detections", "",
+                  "The same windows and the same b-point selection, but each selected raw detection (range, azimuth, "
+                  "compensated Doppler in its sensor's frame, with the sensor's pose) is an extended-Kalman update, instead "
+                  "of the converter's Cartesian points and Doppler velocity fit. R holds the sensor's noise, the contour "
+                  "offset (shared by the step's points, so each carries b times its share) and the cluster's Doppler "
+                  "spread. A single detection informs the radial velocity only; NIS is per update (3 dof) summed over "
+                  "the step's updates. In the calibration control their per-update NIS is near 3 (R describes the synthetic "
+                  "detections) but their NEES is above 4: without a measured Cartesian velocity the estimate leans on the "
+                  "motion model, which does not describe the simulated vehicles' manoeuvres (a larger process noise brings "
+                  "it towards 4), and the linearisation of a polar measurement whose contour-offset noise is large adds to it.", "",
+                  table_all({n: results[n] for n in ("IMM", "CA Kalman filter", *detection_rows) if n in results}, splits), ""]
     if EXTRA in results:
         lines += ["## Extra experiment: KalmanNet trained against the true centre", "",
                   "Simulated data know the object's centre; real RadarScenes does not. Trained against it, KalmanNet can learn "

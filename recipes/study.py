@@ -7,7 +7,8 @@ on an ``eight`` and a ``follow`` drive, each one continuous track, by RMSE, MAE,
 and covariance volume; plus the rows the paper lacked: the measurement itself (the baseline every
 filter must beat), a CA Kalman filter, an IMM tuned by gradient descent through the same trainer
 (against the true centre), an oracle told the true acceleration, and KalmanNet trained against
-the true centre. A
+the true centre; and the IMM (EKF modes) and a CA EKF on the raw radar detections (range,
+azimuth, compensated Doppler), without the Cartesian pre-fit, on the same windows. A
 calibration control runs the filters on the same windows with the measurements replaced by
 truth plus noise drawn from the written R: a correctly specified filter is consistent there, so
 what remains on the real measurements is what R does not describe.
@@ -34,7 +35,8 @@ import torch
 from tensordict import TensorDictBase
 
 from datamodules.clusters import RadarClusterDataModule, continuous_tracks, read_manifest
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter, keys
+from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter,
+                        PositionVelocity, RadarDetection, keys)
 from estimators.baseline import MeasurementBaseline
 from estimators.imm import DEFAULT_TURN_RATE
 from estimators.metrics import EstimationMetrics
@@ -48,8 +50,10 @@ SCENES = ("eight", "follow")
 # shows them) and, beside them, the K-step windows the filters restart on.
 HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", "calibration"
 CONTINUOUS = {scene: f"{scene}_continuous" for scene in SCENES}
+# The filters on the raw detections (RadarDetection; the others take the Cartesian pre-fit).
+DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")
 # The filters whose consistency the calibration control checks (the others: see the report).
-CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle")
+CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle", *DETECTION_ROWS)
 
 
 @dataclass(frozen=True)
@@ -83,12 +87,13 @@ class Row:
     estimator: torch.nn.Module
     trained_on: str | None = None  # "centroid" or "ground_truth" targets; None: not trained
     needs_truth: bool = False  # reads the true acceleration (only simulated data have it)
+    measurement: str = "cartesian"  # what it is fed: the Cartesian pre-fit or the raw "detections"
 
 
-def _imm(learnable: bool) -> IMM:
+def _imm(learnable: bool, measurement=None) -> IMM:
     models = [ConstantVelocity(0.5, learnable=learnable), ConstantAcceleration(0.5, learnable=learnable),
               ConstantTurn(DEFAULT_TURN_RATE, 0.5, learnable=learnable), ConstantTurn(-DEFAULT_TURN_RATE, 0.5, learnable=learnable)]
-    return IMM(models=models, learnable_transition=learnable)
+    return IMM(models=models, learnable_transition=learnable, measurement=measurement)
 
 
 def estimators(seed: int) -> dict[str, Row]:
@@ -104,6 +109,9 @@ def estimators(seed: int) -> dict[str, Row]:
         "IMM (tuned)": Row(_imm(True), trained_on="ground_truth"),
         "Oracle": Row(OracleFilter(), needs_truth=True),
         "KalmanNet (centre targets)": Row(KalmanNet(), trained_on="ground_truth"),
+        # The same models without the converter's pre-fit: each selected detection an EKF update.
+        DETECTION_ROWS[0]: Row(_imm(False, RadarDetection()), measurement="detections"),
+        DETECTION_ROWS[1]: Row(KalmanFilter(ConstantAcceleration(0.5), RadarDetection()), measurement="detections"),
     }
 
 
@@ -185,20 +193,24 @@ def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, cl
     return converted
 
 
-def calibration_batch(batch: TensorDictBase, generator: torch.Generator) -> TensorDictBase:
-    """The same windows with every real point replaced by truth + noise drawn from its own R.
+def calibration_batch(batch: TensorDictBase, generator: torch.Generator, measurement=None) -> TensorDictBase:
+    """The same windows with every real point replaced by ``h(truth)`` + noise drawn from its own R.
 
     A filter whose models are right is consistent on these (NEES about 4): the control that
     says what the real measurements' NEES measures. Needs the true position and velocity.
+    ``measurement`` is the points' model (default the Cartesian ``(x, y, vx, vy)``).
     """
     if not batch.get(keys.TARGET_MASK)[..., :4][batch.get(keys.STEP_MASK)].all():
         raise ValueError(f"key {keys.TARGET_MASK!r}: the calibration control needs the true position and velocity at every step")
+    model = measurement if measurement is not None else PositionVelocity()
     z, R, mask = batch.get(keys.MEASUREMENT_Z), batch.get(keys.MEASUREMENT_R), batch.get(keys.MEASUREMENT_MASK)
-    eye = torch.eye(4, dtype=torch.float64)
+    eye = torch.eye(z.shape[-1], dtype=torch.float64)
     cholesky = torch.linalg.cholesky(torch.where(mask[..., None, None], R.double(), eye))
     noise = (cholesky @ torch.randn(z.shape, generator=generator, dtype=torch.float64).unsqueeze(-1)).squeeze(-1)
-    truth = batch.get(keys.TARGET_STATE)[..., None, :4].double()
-    synthetic = torch.where(mask[..., None], truth + noise, z.double()).to(z.dtype)
+    truth = batch.get(keys.TARGET_STATE)[..., None, :].double().expand(*z.shape[:-1], keys.STATE_DIM)
+    clean = model.h(truth, {k: batch.get(k).double() for k in model.context_keys})
+    noisy = clean + model.residual(clean + noise, clean)  # angles wrapped
+    synthetic = torch.where(mask[..., None], noisy, z.double()).to(z.dtype)
     return batch.clone().set(keys.MEASUREMENT_Z, synthetic)
 
 
@@ -264,25 +276,32 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
     simulated = manifest["targets"]["ground_truth"] > 0
     scenes = [s for s in SCENES if manifest["splits"].get(s, {}).get("windows", 0) > 0]
 
-    def datamodule(targets: str, batch_size: int) -> RadarClusterDataModule:
+    def datamodule(targets: str, batch_size: int, measurement: str = "cartesian") -> RadarClusterDataModule:
         dm = RadarClusterDataModule(str(converted[targets]), batch_size=batch_size, seed=seed, generate=False,
-                                    test_splits=[HELD_OUT, *scenes], pin_memory=False, precision=precision)
+                                    test_splits=[HELD_OUT, *scenes], pin_memory=False, precision=precision,
+                                    measurement=measurement)
         dm.setup("test")
         return dm
 
+    def evaluation_sets(measurement: str, model) -> dict[str, Callable]:
+        """Each evaluation split's batches, with the measurement in the form ``measurement``."""
+        centroid, truth = (datamodule(t, config.batch_size, measurement) for t in ("centroid", "ground_truth"))
+        sets = {
+            HELD_OUT_CENTROID: lambda: centroid._loader(HELD_OUT, train=False),
+            **({HELD_OUT: lambda: truth._loader(HELD_OUT, train=False)} if simulated else {}),
+            **{scene: (lambda s=scene: truth._loader(s, train=False)) for scene in scenes},
+            **{CONTINUOUS[scene]: (lambda s=scene: [continuous_tracks(str(converted["ground_truth"]), s, dtype,
+                                                                      measurement=measurement)]) for scene in scenes},
+        }
+        if simulated:
+            def calibration():
+                generator = torch.Generator().manual_seed(seed)
+                return (calibration_batch(b, generator, model) for b in truth._loader(HELD_OUT, train=False))
+            sets[CALIBRATION] = calibration
+        return sets
+
     data_modules = {t: datamodule(t, config.batch_size) for t in converted}
-    truth = data_modules["ground_truth"]
-    batches = {
-        HELD_OUT_CENTROID: lambda: data_modules["centroid"]._loader(HELD_OUT, train=False),
-        **({HELD_OUT: lambda: truth._loader(HELD_OUT, train=False)} if simulated else {}),
-        **{scene: (lambda s=scene: truth._loader(s, train=False)) for scene in scenes},
-        **{CONTINUOUS[scene]: (lambda s=scene: [continuous_tracks(str(converted["ground_truth"]), s, dtype)]) for scene in scenes},
-    }
-    if simulated:
-        def calibration():
-            generator = torch.Generator().manual_seed(seed)
-            return (calibration_batch(b, generator) for b in truth._loader(HELD_OUT, train=False))
-        batches[CALIBRATION] = calibration
+    batch_sets = {"cartesian": evaluation_sets("cartesian", None), "detections": evaluation_sets("detections", RadarDetection())}
 
     rows = estimators(seed)
     results, traces, trained, described = {}, {}, {}, {}
@@ -308,7 +327,7 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
         estimator.eval()
         _say(f"evaluating {name}")
         results[name] = {}
-        for split, make in batches.items():
+        for split, make in batch_sets[row.measurement].items():
             if (split == CALIBRATION and name not in CALIBRATED) or (row.needs_truth and split == HELD_OUT_CENTROID):
                 continue
             keep = split in CONTINUOUS.values()

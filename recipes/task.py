@@ -96,11 +96,15 @@ class EstimatorTask(L.LightningModule):
                 "(motion models' `learnable: true`; for the IMM also `learnable_transition: true`) to tune "
                 "it by gradient descent, or run `kalmanbench validate|test` instead.")
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        for name, expected in (("measurement_dim", keys.MEASUREMENT_DIM), ("state_dim", keys.STATE_DIM)):
+        measurement = getattr(self.estimator, "measurement", None)
+        measurement_dim = keys.MEASUREMENT_DIM if measurement is None else measurement.dim
+        for name, expected in (("measurement_dim", measurement_dim), ("state_dim", keys.STATE_DIM)):
             found = getattr(datamodule, name, expected)
             if found != expected:
+                model = "" if measurement is None else f" ({type(measurement).__name__})"
                 raise ValueError(f"dataset/estimator schema mismatch: the dataset's {name} is {found}, "
-                                 f"the estimators' schema expects {expected}")
+                                 f"the estimator{model} expects {expected}; for raw detections use "
+                                 "data.measurement: detections with a RadarDetection measurement model")
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.learnable_parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)

@@ -170,3 +170,14 @@ def test_the_command_line_runs_without_lightnings_args_warning(smoke_clusters, i
                            f"--data.path={path}", *QUIET], capture_output=True, text=True, cwd=in_tmp)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "args parameter" not in done.stderr and "position_rmse" in done.stdout
+
+
+def test_test_an_ekf_on_raw_detections(smoke_clusters, in_tmp):
+    """The detections config: a RadarDetection EKF fed data.measurement: detections; the same
+    estimator on the Cartesian data is refused before it runs, naming the fix."""
+    path, _ = smoke_clusters
+    assert _run("test", "--config", str(CONFIGS / "ekf_detections.yaml"), f"--data.path={path}") == 0
+    text = next(in_tmp.glob("runs/ekf_detections/version_*/metrics.csv")).read_text()
+    assert "position_rmse" in text
+    assert _run("test", "--config", str(CONFIGS / "ekf_detections.yaml"), f"--data.path={path}",
+                "--data.measurement=cartesian") != 0

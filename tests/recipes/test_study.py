@@ -132,3 +132,16 @@ def test_a_source_without_ground_truth_runs_the_rows_it_can(smoke_root, tmp_path
     assert results["KalmanNet"]["validation_centroid"]["position_rmse"] > 0
     assert not (tmp_path / "out" / "clusters").exists()  # one conversion, not two
     assert "Table I" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_the_filters_on_raw_detections_have_their_rows_and_calibration(two_runs):
+    """The IMM (EKF modes) and the CA EKF on the raw detections, on the same windows: the
+    calibration's synthetic detections are described by R (per-update NIS of 3 dof near 3),
+    and the report has their section."""
+    out, _ = two_runs
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    for name in ("IMM (raw detections)", "CA EKF (raw detections)"):
+        assert set(results[name]) == set(results["IMM"]), name
+        assert 2.7 <= results[name]["calibration"]["nis_update_mean"] <= 3.3, name
+        assert results[name]["eight_continuous"]["position_rmse"] > 0
+    assert "## Without the pre-fit: the filters on the raw radar detections" in (out / "report.md").read_text()
