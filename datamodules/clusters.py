@@ -499,5 +499,5 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     dt[:, 1:] = np.where(np.arange(1, steps)[None, :] < lengths[:, None], gaps, gap_dt)
     dt[:, 0] = 0.0
     columns["dt"] = dt
-    columns["is_init"] = np.broadcast_to(np.arange(steps)[None, :] == 0, (n, steps))
+    columns["is_init"] = np.broadcast_to(np.arange(steps)[None, :] == 0, (n, steps)).copy()  # writable for torch
     return as_tensordict(columns, (n, steps), dtype, measurement)

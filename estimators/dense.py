@@ -65,6 +65,24 @@ def combine(weights: Tensor, means: Tensor, covariances: Tensor) -> tuple[Tensor
     return mean, 0.5 * (cov + cov.mT)
 
 
+def mix(probabilities: Tensor, states: Tensor, covariances: Tensor, transition_matrix: Tensor):
+    """The IMM's interaction over ``[*B, r, ...]``: ``c̄ = μ p``, the mixing probabilities ``μ_{i|j}``,
+    and the mixed states ``[*B, r, d]`` and covariances ``[*B, r, d, d]`` each model starts from."""
+    c_bar = probabilities @ transition_matrix  # c̄_j = Σ_i μ_i p_ij
+    tiny = torch.finfo(probabilities.dtype).tiny
+    mixing = transition_matrix * probabilities.unsqueeze(-1) / c_bar.clamp_min(tiny).unsqueeze(-2)  # μ_{i|j}
+    mixed_states = torch.einsum("...ij,...id->...jd", mixing, states)
+    spread = states.unsqueeze(-2) - mixed_states.unsqueeze(-3)  # [*B, i, j, d]
+    outer = covariances.unsqueeze(-3) + spread.unsqueeze(-1) * spread.unsqueeze(-2)
+    return c_bar, mixed_states, torch.einsum("...ij,...ijde->...jde", mixing, outer)
+
+
+def predict(states: Tensor, covariances: Tensor, transition: Tensor, process_noise: Tensor) -> tuple[Tensor, Tensor]:
+    """``F x`` and ``F P Fᵀ + Q`` (symmetrised), batched over any leading dims."""
+    predicted_cov = transition @ covariances @ transition.mT + process_noise
+    return (transition @ states.unsqueeze(-1)).squeeze(-1), 0.5 * (predicted_cov + predicted_cov.mT)
+
+
 def run_imm(models, transition_matrix: Tensor | None, initial_probabilities: Tensor | None, z: Tensor, R: Tensor,
             mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
             carry: dict | None = None) -> dict[str, Tensor]:
@@ -110,19 +128,12 @@ def run_imm(models, transition_matrix: Tensor | None, initial_probabilities: Ten
             if single:
                 c_bar, mixed_states, mixed_covs = probs, states, covs
             else:
-                c_bar = probs @ transition_matrix  # c̄_j = Σ_i μ_i p_ij
-                mixing = transition_matrix * probs.unsqueeze(-1) / c_bar.clamp_min(tiny).unsqueeze(-2)  # μ_{i|j}
-                mixed_states = torch.einsum("nij,nid->njd", mixing, states)
-                spread = states.unsqueeze(2) - mixed_states.unsqueeze(1)  # [N, i, j, 6]
-                outer = covs.unsqueeze(2) + spread.unsqueeze(-1) * spread.unsqueeze(-2)
-                mixed_covs = torch.einsum("nij,nijde->njde", mixing, outer)
-            F, Q = transition[:, t], process_noise[:, t]
-            predicted = (F @ mixed_states.unsqueeze(-1)).squeeze(-1)
-            predicted_cov = F @ mixed_covs @ F.mT + Q
+                c_bar, mixed_states, mixed_covs = mix(probs, states, covs, transition_matrix)
+            predicted, predicted_cov = predict(mixed_states, mixed_covs, transition[:, t], process_noise[:, t])
             restart = is_init[:, t]
             c_bar = torch.where(restart[:, None], init_probs, c_bar)
             states = torch.where(restart[:, None, None], start[0], predicted)
-            covs = torch.where(restart[:, None, None, None], start[1], 0.5 * (predicted_cov + predicted_cov.mT))
+            covs = torch.where(restart[:, None, None, None], start[1], predicted_cov)
         prior_state, prior_cov = combine(c_bar, states, covs)
         log_weights = c_bar.clamp_min(tiny).log()
         residuals, innovation_covs, log_likelihoods = [], [], []

@@ -194,11 +194,11 @@ class IMM(Estimator):
                              is_init, self.initial_acceleration_std**2, carry)
 
     def step(self, z, R, mask, dt, is_init, state):
+        if not self.fast_paths_apply():
+            return self.model_step(z, R, mask, dt, is_init, state)
         r = len(self.models)
         dtype = z.dtype
-        context = {k: state[k] for k in self.measurement.context_keys}
-        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2,
-                                                      None if self.fast_paths_apply() else self.measurement, context)
+        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
         init_probs = self.initial_probabilities.to(dtype).expand(*z.shape[:-2], r)
         # Every model starts from the same estimate: entries [*B, 1] broadcast over the models.
         states = [x[..., None] for x in la.unpack_vector(init_state)]
@@ -218,19 +218,13 @@ class IMM(Estimator):
         residuals, innovation_covs, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
             valid = updates[..., point]
-            if self.fast_paths_apply():
-                z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
-                R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
-                out = update_entries(states, covs, z_point, R_point, valid[..., None])
-                # The mixture's predictive moments for this point, for NIS and its likelihood.
-                predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
-                residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
-                innovation_covs.append(la.pack(innovation_cov, like=dt))
-            else:
-                out, residual, innovation_cov = self._model_update(states, covs, log_weights.exp(), z[..., point, :],
-                                                                   R[..., point, :, :], valid, context, point, dt)
-                residuals.append(residual)
-                innovation_covs.append(innovation_cov)
+            z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
+            R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
+            out = update_entries(states, covs, z_point, R_point, valid[..., None])
+            # The mixture's predictive moments for this point, for NIS and its likelihood.
+            predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
+            residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
+            innovation_covs.append(la.pack(innovation_cov, like=dt))
             joint = log_weights + out["log_likelihood"]
             log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
             log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
@@ -247,26 +241,59 @@ class IMM(Estimator):
         }
 
 
-    def _model_update(self, states, covs, weights, z, R, valid, context, point, like):
-        """Every mode's update with any measurement model (:mod:`estimators.updates`), on
-        dense ``[*B, r, ...]`` tensors; returns the per-mode outputs as entries, and the
-        mixture's residual and innovation covariance (moment matched, angles wrapped)."""
-        r = len(self.models)
-        state = la.pack(states, like=like[..., None]).expand(*like.shape, r, 6)
-        cov = la.pack(covs, like=like[..., None]).expand(*like.shape, r, 6, 6)
+    def model_step(self, z, R, mask, dt, is_init, state):
+        """The step for any measurement model, on dense ``[*B, r, ...]`` tensors: every mode an
+        EKF update (:mod:`estimators.updates`), or a UKF one with :attr:`sigma_points`; the
+        mixture's predicted measurement and innovation covariance moment matched, angles wrapped."""
+        r, dtype, batch = len(self.models), z.dtype, z.shape[:-2]
+        measurement = self.measurement
+        context = {k: state[k] for k in measurement.context_keys}
+        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2, measurement, context)
+        c_bar = self.initial_probabilities.to(dtype).expand(*batch, r)
+        states, covs = init_state.unsqueeze(-2).expand(*batch, r, 6), init_cov.unsqueeze(-3).expand(*batch, r, 6, 6)
+        if keys.IMM_PROBABILITIES in state:
+            safe_dt = torch.where(is_init, 1.0, dt)
+            transition = torch.stack([m.transition(safe_dt) for m in self.models], -3)
+            process_noise = torch.stack([m.process_noise(safe_dt) for m in self.models], -3)
+            pred_c_bar, mixed_states, mixed_covs = dense.mix(state[keys.IMM_PROBABILITIES], state[keys.IMM_STATE],
+                                                             state[keys.IMM_COVARIANCE], self.transition_matrix.to(dtype))
+            pred_states, pred_covs = dense.predict(mixed_states, mixed_covs, transition, process_noise)
+            starts = is_init[..., None]
+            c_bar = torch.where(starts, c_bar, pred_c_bar)
+            states = torch.where(starts[..., None], states, pred_states)
+            covs = torch.where(starts[..., None, None], covs, pred_covs)
+        prior_state, prior_cov = dense.combine(c_bar, states, covs)
+        updates = mask & ~(used & is_init[..., None])
+        log_weights = c_bar.clamp_min(torch.finfo(dtype).tiny).log()
         over_modes = lambda t: t.unsqueeze(-2).expand(*t.shape[:-1], r, t.shape[-1])  # noqa: E731
-        out = measurement_update(state, cov, over_modes(z), R.unsqueeze(-3).expand(*R.shape[:-2], r, *R.shape[-2:]),
-                                 valid[..., None].expand(*valid.shape, r), self.measurement,
-                                 {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
-        predicted = out["predicted"]
-        # The mixture's mean, angles taken relative to mode 0's prediction.
-        mixture = predicted[..., 0, :] + (weights[..., None] * self.measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
-        spread = self.measurement.residual(predicted, mixture.unsqueeze(-2))
-        innovation_cov = (weights[..., None, None] * (out["innovation_covariance"] + spread[..., :, None] * spread[..., None, :])).sum(-3)
-        residual = torch.where(valid[..., None], self.measurement.residual(z, mixture), 0.0)
-        entries = {"state": la.unpack_vector(out["state"]), "covariance": la.unpack(out["covariance"]),
-                   "log_likelihood": out["log_likelihood"]}
-        return entries, residual, innovation_cov
+        residuals, innovation_covs, log_likelihoods = [], [], []
+        for point in range(z.shape[-2]):
+            valid = updates[..., point]
+            out = measurement_update(states, covs, over_modes(z[..., point, :]),
+                                     R[..., point, None, :, :].expand(*batch, r, *R.shape[-2:]),
+                                     valid[..., None].expand(*batch, r), measurement,
+                                     {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
+            weights, predicted = log_weights.exp(), out["predicted"]
+            # The mixture's predicted measurement, angles taken relative to mode 0's.
+            mixture = predicted[..., 0, :] + (weights[..., None] * measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
+            spread = measurement.residual(predicted, mixture.unsqueeze(-2))
+            outer = out["innovation_covariance"] + spread.unsqueeze(-1) * spread.unsqueeze(-2)
+            innovation_covs.append((weights[..., None, None] * outer).sum(-3))
+            residuals.append(torch.where(valid[..., None], measurement.residual(z[..., point, :], mixture), 0.0))
+            joint = log_weights + out["log_likelihood"]
+            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
+            log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
+            states, covs = out["state"], out["covariance"]
+        probabilities = log_weights.exp()
+        posterior_state, posterior_cov = dense.combine(probabilities, states, covs)
+        return {
+            **schema_outputs(prior_state, prior_cov, posterior_state, posterior_cov, residuals, innovation_covs,
+                             log_likelihoods, updates),
+            keys.IMM_PRIOR_PROBABILITIES: c_bar,
+            keys.IMM_PROBABILITIES: probabilities,
+            keys.IMM_STATE: states,
+            keys.IMM_COVARIANCE: covs,
+        }
 
 
 def combine(weights: Tensor, means: la.Vector, covariances: la.Matrix, model_dim: int = -1):

@@ -311,7 +311,9 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "the step's updates. In the calibration control their per-update NIS is near 3 (R describes the synthetic "
                   "detections) but their NEES is above 4: without a measured Cartesian velocity the estimate leans on the "
                   "motion model, which does not describe the simulated vehicles' manoeuvres (a larger process noise brings "
-                  "it towards 4), and the linearisation of a polar measurement whose contour-offset noise is large adds to it.", "",
+                  "it towards 4), and the linearisation of a polar measurement whose contour-offset noise is large adds to it: "
+                  "a car a few metres away spans tens of degrees of azimuth, and a window that starts there can lose the "
+                  "track (its NEES then dominates the mean; the median stays near that of the Cartesian filters).", "",
                   table_all({n: results[n] for n in ("IMM", "CA Kalman filter", *detection_rows) if n in results}, splits), ""]
     if EXTRA in results:
         lines += ["## Extra experiment: KalmanNet trained against the true centre", "",

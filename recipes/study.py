@@ -52,6 +52,7 @@ HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", 
 CONTINUOUS = {scene: f"{scene}_continuous" for scene in SCENES}
 # The filters on the raw detections (RadarDetection; the others take the Cartesian pre-fit).
 DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")
+DETECTION_BATCH_SIZE = 512  # windows per evaluation batch of those rows (their torch step costs per step)
 # The filters whose consistency the calibration control checks (the others: see the report).
 CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle", *DETECTION_ROWS)
 
@@ -283,9 +284,9 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
         dm.setup("test")
         return dm
 
-    def evaluation_sets(measurement: str, model) -> dict[str, Callable]:
+    def evaluation_sets(measurement: str, model, batch_size: int) -> dict[str, Callable]:
         """Each evaluation split's batches, with the measurement in the form ``measurement``."""
-        centroid, truth = (datamodule(t, config.batch_size, measurement) for t in ("centroid", "ground_truth"))
+        centroid, truth = (datamodule(t, batch_size, measurement) for t in ("centroid", "ground_truth"))
         sets = {
             HELD_OUT_CENTROID: lambda: centroid._loader(HELD_OUT, train=False),
             **({HELD_OUT: lambda: truth._loader(HELD_OUT, train=False)} if simulated else {}),
@@ -301,7 +302,10 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
         return sets
 
     data_modules = {t: datamodule(t, config.batch_size) for t in converted}
-    batch_sets = {"cartesian": evaluation_sets("cartesian", None), "detections": evaluation_sets("detections", RadarDetection())}
+    # The filters on raw detections run the torch step (the kernels compute the Cartesian model
+    # only), whose cost is per step: they get larger batches (windows are independent).
+    batch_sets = {"cartesian": evaluation_sets("cartesian", None, config.batch_size),
+                  "detections": evaluation_sets("detections", RadarDetection(), DETECTION_BATCH_SIZE)}
 
     rows = estimators(seed)
     results, traces, trained, described = {}, {}, {}, {}
