@@ -132,9 +132,8 @@ class Estimator(TensorDictModuleBase):
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
 
     def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
-        """Validate a whole ``[*B, T]`` sequence once; its step inputs flat ``[N, T, ...]`` and
-        the carried state flat ``[N, ...]``."""
-        self._check_sequence(sequence, state)
+        """A (validated) ``[*B, T]`` sequence's step inputs flat ``[N, T, ...]`` and the carried
+        state flat ``[N, ...]``."""
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         flat = lambda t: t.reshape(-1, steps, *t.shape[len(batch) + 1:])  # noqa: E731
         inputs = [flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS]
@@ -195,6 +194,7 @@ class Estimator(TensorDictModuleBase):
         that gives the same result, and may skip work for outputs outside ``out_keys``
         (None: all of :attr:`out_keys`)."""
         wanted = self.out_keys if out_keys is None else list(out_keys)
+        self._check_sequence(sequence, state)  # once for the whole sequence: no path checks a step again
         if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
             fast = self._differentiable_sequence(sequence, state)
         else:
@@ -202,18 +202,23 @@ class Estimator(TensorDictModuleBase):
         if fast is not None:
             return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
         outputs, carried = [], state
+        # A subclass with its own forward keeps it; the base one skips the step check done above.
+        step_of = self if type(self).forward is not Estimator.forward else lambda td: self._step_tensordict(td, False)
         for t in range(sequence.batch_size[-1]):
             step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)
             if carried is not None:
                 step.update(carried)
-            out = self(step)
+            out = step_of(step)
             carried = out.select(*self.state_keys)
             outputs.append(out.select(*wanted))
         return torch.stack(outputs, dim=sequence.batch_dims - 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._step_tensordict(tensordict, self.validate)
+
+    def _step_tensordict(self, tensordict: TensorDictBase, validate: bool) -> TensorDictBase:
         state_keys = self.state_keys
-        if self.validate:
+        if validate:
             check_step_inputs(tensordict, state_keys, getattr(self, "measurement", None))
         state = {k: tensordict.get(k) for k in (*state_keys, *self.extra_in_keys) if tensordict.get(k, None) is not None}
         inputs = (

@@ -21,7 +21,6 @@ Example:
 from __future__ import annotations
 
 import functools
-from numbers import Number
 
 import torch
 from torch import Tensor
@@ -32,7 +31,9 @@ Vector = list[Entry]
 
 
 def _is(value, constant: float) -> bool:
-    return isinstance(value, Number) and value == constant
+    # Concrete types: isinstance against the numbers ABC costs several times more, and the
+    # unrolled algebra asks this millions of times per sequence.
+    return isinstance(value, (float, int)) and value == constant
 
 
 def mul(a: Entry, b: Entry) -> Entry:
