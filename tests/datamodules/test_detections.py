@@ -84,3 +84,17 @@ def test_unknown_measurement_form_is_named(smoke_clusters):
         RadarClusterDataModule(str(dst), measurement="polar")
     with pytest.raises(ValueError, match="measurement"):
         ClusterWindows(str(dst), "train", 20, 4, measurement="polar")
+
+
+def test_a_dataset_converted_before_the_detections_is_refused(smoke_clusters, tmp_path):
+    import json
+    import shutil
+
+    dst, _ = smoke_clusters
+    old = tmp_path / "old"
+    shutil.copytree(dst, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    manifest["schema_version"] = 1
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"manifest.json: field 'schema_version' is 1, expected 2; reconvert"):
+        RadarClusterDataModule(str(old), generate=False).setup("test")
