@@ -22,6 +22,14 @@ def _fail(key, message: str):
     raise ValueError(f"key {key!r}: {message}")
 
 
+def _symmetric(matrices, rtol: float, atol: float) -> bool:
+    """``torch.allclose(M, Mᵀ)`` on the off-diagonal pairs only: a whole sequence's R is millions
+    of small matrices, and comparing every entry with its transpose costs several full copies."""
+    upper = torch.triu_indices(matrices.shape[-1], matrices.shape[-1], 1, device=matrices.device)
+    above, below = matrices[..., upper[0], upper[1]], matrices[..., upper[1], upper[0]]
+    return bool(((above - below).abs() <= atol + rtol * below.abs()).all())
+
+
 def check_step_inputs(td: TensorDictBase, state_keys: Sequence = (), measurement=None) -> None:
     """Raise ``ValueError`` naming the key if one step's inputs break the schema.
 
@@ -69,7 +77,7 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = (), measurement
     if real_R.numel():
         if not torch.isfinite(real_R).all():
             _fail(keys.MEASUREMENT_R, "non-finite value at a real (unmasked) point")
-        if not torch.allclose(real_R, real_R.mT, rtol=1e-5, atol=1e-8 * real_R.abs().amax().item()):
+        if not _symmetric(real_R, rtol=1e-5, atol=1e-8 * real_R.abs().amax().item()):
             _fail(keys.MEASUREMENT_R, "not symmetric at a real point; expected a covariance")
         if (torch.linalg.cholesky_ex(real_R).info != 0).any():
             _fail(keys.MEASUREMENT_R, "not positive definite at a real point; expected a covariance")
