@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_filters import scan_by_scan  # the pipeline's loop, the same as the KF/IMM benchmark's
 
 STEPS = 100
 
@@ -46,17 +47,8 @@ def ours(kind: str, seq, dtype, repeats: int) -> dict:
     estimator = cls(ConstantAcceleration(0.5), RadarDetection(), initial_acceleration_std=1.0, validate=False).to(dtype)
     seq = seq.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
     steps = [seq[:, t].select(*estimator.in_keys, strict=False).contiguous() for t in range(STEPS)]
-
-    def scan_by_scan():
-        carried = None
-        for step in steps:
-            step = step.clone(False)
-            if carried is not None:
-                step.update(carried)
-            carried = estimator(step).select(*estimator.state_keys)
-
     with torch.no_grad():
-        scan = _best_of(repeats, scan_by_scan)
+        scan = _best_of(repeats, lambda: scan_by_scan(estimator, steps))
         roll = _best_of(repeats, lambda: rollout(estimator, seq))
     n = seq.batch_size[0] * STEPS
     return {"scan_by_scan": n / scan, "rollout": n / roll}

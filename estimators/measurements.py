@@ -88,12 +88,20 @@ class MeasurementModel(nn.Module):
         return {key: (*batch_shape, n_points, dim) for key, dim in zip(self.context_keys, self.context_dims)}
 
 
-def _selection(rows: int, dtype, device) -> Tensor:
-    """``[I_rows 0]``: a model that observes the first ``rows`` states directly."""
-    return torch.eye(rows, keys.STATE_DIM, dtype=dtype, device=device)
+class _ObservedStates(MeasurementModel):
+    """A linear model that observes the first ``dim`` states directly: ``H = [I_dim 0]``."""
+
+    linear = True
+
+    def h(self, state, context):
+        return state[..., : self.dim]
+
+    def jacobian(self, state, context):
+        selection = torch.eye(self.dim, keys.STATE_DIM, dtype=state.dtype, device=state.device)
+        return selection.expand(*state.shape[:-1], self.dim, keys.STATE_DIM)
 
 
-class PositionVelocity(MeasurementModel):
+class PositionVelocity(_ObservedStates):
     """``z = (x, y, vx, vy)``: ``H = [I₄ 0]``, the schema's default measurement.
 
     The fused kernels and the dense differentiable path compute exactly this model.
@@ -106,19 +114,12 @@ class PositionVelocity(MeasurementModel):
 
     names = keys.MEASUREMENT_NAMES
     angular = (False,) * 4
-    linear = True
-
-    def h(self, state, context):
-        return state[..., : self.dim]
-
-    def jacobian(self, state, context):
-        return _selection(self.dim, state.dtype, state.device).expand(*state.shape[:-1], self.dim, keys.STATE_DIM)
 
     def initial_state(self, z, R, context):
         return z, R
 
 
-class Position(MeasurementModel):
+class Position(_ObservedStates):
     """``z = (x, y)``: a position-only sensor (a camera's or lidar's object centre).
 
     A track starts at the measured position with velocity 0 and a prior velocity std of
@@ -137,19 +138,12 @@ class Position(MeasurementModel):
 
     names = keys.MEASUREMENT_NAMES[:2]
     angular = (False, False)
-    linear = True
 
     def __init__(self, initial_velocity_std: float = 20.0) -> None:
         super().__init__()
         if not initial_velocity_std > 0:
             raise ValueError(f"initial_velocity_std must be positive, got {initial_velocity_std}")
         self.initial_velocity_std = float(initial_velocity_std)
-
-    def h(self, state, context):
-        return state[..., :2]
-
-    def jacobian(self, state, context):
-        return _selection(2, state.dtype, state.device).expand(*state.shape[:-1], 2, keys.STATE_DIM)
 
     def initial_state(self, z, R, context):
         batch = z.shape[:-1]

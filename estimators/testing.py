@@ -7,10 +7,13 @@ definite ``R``. Ground truth and its mask are included, so losses and metrics ca
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 
 from estimators import keys
+from estimators.measurements import SENSOR_POSE, RadarDetection, wrap_angle
 from estimators.motion import ConstantAcceleration
 
 
@@ -19,6 +22,46 @@ def random_covariance(shape, dim: int, scale: float, generator: torch.Generator,
     q, _ = torch.linalg.qr(torch.randn(*shape, dim, dim, generator=generator, dtype=torch.float64))
     eigenvalues = scale * (0.1 + torch.rand(*shape, dim, generator=generator, dtype=torch.float64))
     return ((q * eigenvalues[..., None, :]) @ q.mT).to(dtype)
+
+
+def _propagate(x: torch.Tensor, F: torch.Tensor, Q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Truth ``[N, T, 6]`` from ``x [N, 6]``: ``x_t = F_t x_{t-1} + w_t``, ``w_t ~ N(0, Q_t)`` (float64)."""
+    f64, truth = torch.float64, [x]
+    for t in range(1, F.shape[1]):
+        noise = torch.linalg.cholesky(Q[:, t] + 1e-12 * torch.eye(6, dtype=f64)) @ torch.randn(len(x), 6, 1, generator=generator, dtype=f64)
+        x = (F[:, t] @ x[..., None])[..., 0] + noise[..., 0]
+        truth.append(x)
+    return torch.stack(truth, 1)
+
+
+def _point_mask(batch: int, steps: int, n_points: int, missed_probability: float, generator: torch.Generator) -> torch.Tensor:
+    """Each point real with probability 0.7, the first unless the step is missed; a track's first point always."""
+    mask = torch.rand(batch, steps, n_points, generator=generator) < 0.7
+    mask[..., 0] = torch.rand(batch, steps, generator=generator) >= missed_probability
+    mask[:, 0, 0] = True
+    return mask
+
+
+def _sequence(z, R, mask, dt, truth, dtype, context: dict | None = None) -> TensorDict:
+    """The schema's ``[batch, steps]`` tensordict: each track starts at step 0 (its dt 0)."""
+    batch, steps = dt.shape
+    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    dt[:, 0] = 0.0
+    return TensorDict(
+        {
+            keys.MEASUREMENT_Z: z.to(dtype),
+            keys.MEASUREMENT_R: R.to(dtype),
+            keys.MEASUREMENT_MASK: mask,
+            **{key: value.to(dtype) for key, value in (context or {}).items()},
+            keys.DT: dt.to(dtype),
+            keys.IS_INIT: is_init,
+            keys.TARGET_STATE: truth.to(dtype),
+            keys.TARGET_MASK: torch.ones(batch, steps, 6, dtype=torch.bool),
+            keys.TARGET_RANGE: truth[..., :2].norm(dim=-1).to(dtype),
+        },
+        batch_size=[batch, steps],
+    )
 
 
 def random_sequence(
@@ -58,36 +101,13 @@ def random_sequence(
     F, Q = motion(dt)
     x = torch.cat([20 * torch.randn(batch, 2, generator=g, dtype=f64), 5 * torch.randn(batch, 2, generator=g, dtype=f64),
                    torch.randn(batch, 2, generator=g, dtype=f64)], -1)
-    truth = []
-    for t in range(steps):
-        if t > 0:
-            noise = torch.linalg.cholesky(Q[:, t] + 1e-12 * torch.eye(6, dtype=f64)) @ torch.randn(batch, 6, 1, generator=g, dtype=f64)
-            x = (F[:, t] @ x[..., None])[..., 0] + noise[..., 0]
-        truth.append(x)
-    truth = torch.stack(truth, 1)
+    truth = _propagate(x, F, Q, g)
     R = random_covariance((batch, steps, n_points), 4, measurement_scale, g, f64)
     noise = (torch.linalg.cholesky(R) @ torch.randn(batch, steps, n_points, 4, 1, generator=g, dtype=f64))[..., 0]
     z = truth[:, :, None, :4] + noise
-    mask = torch.rand(batch, steps, n_points, generator=g) < 0.7
-    mask[..., 0] = torch.rand(batch, steps, generator=g) >= missed_probability
-    mask[:, 0, 0] = True
+    mask = _point_mask(batch, steps, n_points, missed_probability, g)
     mask[:, 0, 1:] = mask[:, 0, 1:] | (n_points > 1)
-    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
-    is_init[:, 0] = True
-    dt[:, 0] = 0.0
-    return TensorDict(
-        {
-            keys.MEASUREMENT_Z: z.to(dtype),
-            keys.MEASUREMENT_R: R.to(dtype),
-            keys.MEASUREMENT_MASK: mask,
-            keys.DT: dt.to(dtype),
-            keys.IS_INIT: is_init,
-            keys.TARGET_STATE: truth.to(dtype),
-            keys.TARGET_MASK: torch.ones(batch, steps, 6, dtype=torch.bool),
-            keys.TARGET_RANGE: truth[..., :2].norm(dim=-1).to(dtype),
-        },
-        batch_size=[batch, steps],
-    )
+    return _sequence(z, R, mask, dt, truth, dtype)
 
 
 def random_radar_sequence(
@@ -117,10 +137,6 @@ def random_radar_sequence(
         >>> seq["measurement", "z"].shape, seq["measurement", "sensor_pose"].shape
         (torch.Size([2, 5, 2, 3]), torch.Size([2, 5, 2, 3]))
     """
-    import math
-
-    from estimators.measurements import SENSOR_POSE, RadarDetection, wrap_angle
-
     g = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     # Draw spare tracks, keep those that stay clear of the car.
@@ -131,13 +147,7 @@ def random_radar_sequence(
     bearing = 2 * math.pi * torch.rand(draws, generator=g, dtype=f64)
     x = torch.cat([torch.stack([distance * bearing.cos(), distance * bearing.sin()], -1),
                    3 * torch.randn(draws, 2, generator=g, dtype=f64), torch.randn(draws, 2, generator=g, dtype=f64)], -1)
-    truth = []
-    for t in range(steps):
-        if t > 0:
-            noise = torch.linalg.cholesky(Q[:, t] + 1e-12 * torch.eye(6, dtype=f64)) @ torch.randn(draws, 6, 1, generator=g, dtype=f64)
-            x = (F[:, t] @ x[..., None])[..., 0] + noise[..., 0]
-        truth.append(x)
-    truth = torch.stack(truth, 1)
+    truth = _propagate(x, F, Q, g)
     clear = (truth[..., :2].norm(dim=-1).amin(-1) >= min_distance).nonzero()[:batch, 0]
     if len(clear) < batch:
         raise ValueError(f"min_distance {min_distance} m: too few tracks stay that far away; lower it or widen distance_range")
@@ -151,23 +161,5 @@ def random_radar_sequence(
     clean = RadarDetection().h(truth[:, :, None, :].expand(batch, steps, n_points, 6), {SENSOR_POSE: pose})
     z = clean + stds * torch.randn(batch, steps, n_points, 3, generator=g, dtype=f64)
     z[..., 1] = wrap_angle(z[..., 1])
-    mask = torch.rand(batch, steps, n_points, generator=g) < 0.7
-    mask[..., 0] = torch.rand(batch, steps, generator=g) >= missed_probability
-    mask[:, 0, 0] = True
-    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
-    is_init[:, 0] = True
-    dt[:, 0] = 0.0
-    return TensorDict(
-        {
-            keys.MEASUREMENT_Z: z.to(dtype),
-            keys.MEASUREMENT_R: R.to(dtype),
-            keys.MEASUREMENT_MASK: mask,
-            SENSOR_POSE: pose.to(dtype),
-            keys.DT: dt.to(dtype),
-            keys.IS_INIT: is_init,
-            keys.TARGET_STATE: truth.to(dtype),
-            keys.TARGET_MASK: torch.ones(batch, steps, 6, dtype=torch.bool),
-            keys.TARGET_RANGE: truth[..., :2].norm(dim=-1).to(dtype),
-        },
-        batch_size=[batch, steps],
-    )
+    mask = _point_mask(batch, steps, n_points, missed_probability, g)
+    return _sequence(z, R, mask, dt, truth, dtype, {SENSOR_POSE: pose})

@@ -277,12 +277,17 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
     simulated = manifest["targets"]["ground_truth"] > 0
     scenes = [s for s in SCENES if manifest["splits"].get(s, {}).get("windows", 0) > 0]
 
+    made: dict[tuple, RadarClusterDataModule] = {}
+
     def datamodule(targets: str, batch_size: int, measurement: str = "cartesian") -> RadarClusterDataModule:
-        dm = RadarClusterDataModule(str(converted[targets]), batch_size=batch_size, seed=seed, generate=False,
-                                    test_splits=[HELD_OUT, *scenes], pin_memory=False, precision=precision,
-                                    measurement=measurement)
-        dm.setup("test")
-        return dm
+        """One checked data module per (targets, batch size, measurement form), shared by training and evaluation."""
+        key = (targets, batch_size, measurement)
+        if key not in made:
+            made[key] = RadarClusterDataModule(str(converted[targets]), batch_size=batch_size, seed=seed, generate=False,
+                                               test_splits=[HELD_OUT, *scenes], pin_memory=False, precision=precision,
+                                               measurement=measurement)
+            made[key].setup("test")
+        return made[key]
 
     def evaluation_sets(measurement: str, model, batch_size: int) -> dict[str, Callable]:
         """Each evaluation split's batches, with the measurement in the form ``measurement``."""
@@ -301,7 +306,6 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
             sets[CALIBRATION] = calibration
         return sets
 
-    data_modules = {t: datamodule(t, config.batch_size) for t in converted}
     # The filters on raw detections run the torch step (the kernels compute the Cartesian model
     # only), whose cost is per step: they get larger batches (windows are independent).
     batch_sets = {"cartesian": evaluation_sets("cartesian", None, config.batch_size),
@@ -317,8 +321,7 @@ def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0,
         described[name] = repr(estimator)
         if row.trained_on is not None:
             imm = isinstance(estimator, IMM)
-            dm = data_modules[row.trained_on] if not imm or config.imm_batch_size == config.batch_size else datamodule(
-                row.trained_on, config.imm_batch_size)
+            dm = datamodule(row.trained_on, config.imm_batch_size if imm else config.batch_size)
             task = EstimatorTask(estimator, learning_rate=config.imm_learning_rate if imm else config.learning_rate,
                                  precision=precision)
             epochs = config.imm_epochs if imm else config.kalmannet_epochs
