@@ -1,6 +1,6 @@
 """Interchangeable state estimators sharing one tensordict schema (see estimators.keys)."""
 
-from estimators import backends, dense, keys
+from estimators import backends, dense, keys, scan
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
@@ -30,4 +30,5 @@ __all__ = [
     "dense",
     "keys",
     "rollout",
+    "scan",
 ]

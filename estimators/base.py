@@ -102,20 +102,21 @@ class Estimator(TensorDictModuleBase):
         """
         raise NotImplementedError
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict) -> dict | None:
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict, wanted=None) -> dict | None:
         """Whole-sequence outputs ``[N, T, ...]`` on a fast differentiable path (flat ``[N, T]``
-        inputs, ``carry`` the previous step's ``state_keys`` or empty), or None where there is
-        none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
+        inputs, ``carry`` the previous step's ``state_keys`` or empty; at least the outputs in
+        ``wanted``, None: all), or None where there is none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
         step-by-step reference where it raises :class:`~estimators.linalg.Unfactorable`.
         Estimators without one keep this default."""
         return None
 
-    def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> dict | None:
+    def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None,
+                                 wanted=None) -> dict | None:
         if type(self).differentiable_sequence is Estimator.differentiable_sequence:
             return None
         inputs, carry = self._flat_sequence(sequence, state)
         try:
-            outputs = self.differentiable_sequence(*inputs, carry)
+            outputs = self.differentiable_sequence(*inputs, carry, wanted)
         except linalg.Unfactorable:  # the reference step repairs such tracks in float64
             return None
         if outputs is None:
@@ -196,7 +197,7 @@ class Estimator(TensorDictModuleBase):
         wanted = self.out_keys if out_keys is None else list(out_keys)
         self._check_sequence(sequence, state)  # once for the whole sequence: no path checks a step again
         if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
-            fast = self._differentiable_sequence(sequence, state)
+            fast = self._differentiable_sequence(sequence, state, wanted)
         else:
             fast = self._native_sequence(sequence, state, wanted)
         if fast is not None:

@@ -1,5 +1,5 @@
-"""Whole sequences of the Kalman filter and the IMM in dense batched tensors: the fast
-differentiable path.
+"""Whole sequences of the IMM in dense batched tensors: its fast differentiable path (the
+Kalman filter's is :mod:`estimators.scan`), and the dense algebra both share.
 
 The reference step (:mod:`estimators.kalman`, :mod:`estimators.imm`) works on unrolled
 entries: exact and cheap per element, but a 6x6 product is dozens of tiny tensors, so autograd
@@ -22,38 +22,44 @@ import torch
 from torch import Tensor
 
 from estimators import keys
-from estimators.linalg import Unfactorable
+from estimators.linalg import Unfactorable, fused_measurement
 from estimators.kalman import initial_estimate
 
 N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
 
 
-def update(x: Tensor, P: Tensor, z: Tensor, R: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """One Joseph-form update with ``H = [I₄ 0]`` where ``valid``: ``x [..., 6]``, ``P [..., 6, 6]``,
-    ``z [..., 4]``, ``R [..., 4, 4]``, ``valid [...]``.
+def update(x: Tensor, P: Tensor, z: Tensor, R: Tensor, valid: Tensor | None = None
+           ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One update with ``H = [I₄ 0]`` where ``valid`` (None: everywhere): ``x [..., 6]``,
+    ``P [..., 6, 6]``, ``z [..., 4]``, ``R [..., 4, 4]``, ``valid [...]``.
 
-    Returns the new ``x``, ``P``, the residual ``ν``, ``S`` and ``log N(ν; 0, S)`` (0 where not valid).
+    One triangular solve ``L⁻¹ [H P | ν]`` (``S = L Lᵀ``) gives ``U = L⁻¹ H P`` and the whitened
+    residual ``w = L⁻¹ ν``: ``x + Uᵀ w``, ``P − Uᵀ U`` (symmetric by construction) and
+    ``log N(ν; 0, S)`` from ``|w|²`` and ``L``'s diagonal. The reference step's Joseph form gives
+    the same in exact arithmetic; this is a third of the operations, which is what a
+    differentiable recursion on small tensors pays for.
+
+    Returns the new ``x``, ``P``, the residual ``ν``, ``S``, ``log N(ν; 0, S)`` (0 where not valid)
+    and whether any ``S`` failed to factor (a tensor: the caller checks once, not every step).
     """
-    eye4 = torch.eye(N_OBS, dtype=P.dtype, device=P.device)
-    R = torch.where(valid[..., None, None], R, eye4)  # padding may hold any R
+    if valid is not None:
+        R = torch.where(valid[..., None, None], R, torch.eye(N_OBS, dtype=P.dtype, device=P.device))  # padding: any R
     S = P[..., :N_OBS, :N_OBS] + R
     cholesky, info = torch.linalg.cholesky_ex(S)
-    if bool((info != 0).any()):
-        raise Unfactorable("innovation covariance not positive definite")
-    gain = torch.cholesky_solve(P[..., :N_OBS, :], cholesky).mT  # K = P Hᵀ S⁻¹
     residual = z - x[..., :N_OBS]
-    new_x = x + (gain @ residual.unsqueeze(-1)).squeeze(-1)
-    identity_minus_kh = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device).expand_as(P).clone()
-    identity_minus_kh[..., :, :N_OBS] -= gain
-    new_P = identity_minus_kh @ P @ identity_minus_kh.mT + gain @ R @ gain.mT
-    new_P = 0.5 * (new_P + new_P.mT)
-    whitened = torch.linalg.solve_triangular(cholesky, residual.unsqueeze(-1), upper=False).squeeze(-1)
+    solved = torch.linalg.solve_triangular(cholesky, torch.cat([P[..., :N_OBS, :], residual.unsqueeze(-1)], -1), upper=False)
+    factor, whitened = solved[..., :-1], solved[..., -1]
+    new_x = x + (factor.mT @ whitened.unsqueeze(-1)).squeeze(-1)
+    new_P = P - factor.mT @ factor
     log_det = 2 * torch.log(torch.diagonal(cholesky, dim1=-2, dim2=-1)).sum(-1)
     log_likelihood = -0.5 * (whitened.square().sum(-1) + log_det + N_OBS * LOG_2PI)
+    failed = (info != 0).any()
+    if valid is None:
+        return new_x, new_P, residual, S, log_likelihood, failed
     v = valid[..., None]
     return (torch.where(v, new_x, x), torch.where(v[..., None], new_P, P), torch.where(v, residual, 0.0), S,
-            torch.where(valid, log_likelihood, 0.0))
+            torch.where(valid, log_likelihood, 0.0), failed)
 
 
 def combine(weights: Tensor, means: Tensor, covariances: Tensor) -> tuple[Tensor, Tensor]:
@@ -83,88 +89,115 @@ def predict(states: Tensor, covariances: Tensor, transition: Tensor, process_noi
     return (transition @ states.unsqueeze(-1)).squeeze(-1), 0.5 * (predicted_cov + predicted_cov.mT)
 
 
-def run_imm(models, transition_matrix: Tensor | None, initial_probabilities: Tensor | None, z: Tensor, R: Tensor,
-            mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
-            carry: dict | None = None) -> dict[str, Tensor]:
-    """The IMM (or, with one model and no transition matrix, the Kalman filter) over whole sequences.
+INNOVATION_KEYS = (keys.INNOVATION_RESIDUAL, keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD)
+OUT_KEYS = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE,
+            keys.POSTERIOR_COVARIANCE_KNOWN, *INNOVATION_KEYS, keys.INNOVATION_MASK, keys.IMM_PRIOR_PROBABILITIES,
+            keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
+
+
+def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z: Tensor, R: Tensor, mask: Tensor,
+            dt: Tensor, is_init: Tensor, initial_acceleration_variance: float, carry: dict | None = None,
+            wanted=None) -> dict[str, Tensor]:
+    """The IMM over whole sequences.
+
+    The recursion updates each step once, with the step's points fused into one measurement
+    (:func:`~estimators.linalg.fused_measurement`): per model the same posterior as the
+    reference's sequential updates, and a likelihood that differs from theirs by a factor the
+    same for every model, so the same mode probabilities. The mixtures and, where wanted, each
+    point's innovation (the sequential updates from each step's prior) follow for all steps at
+    once after the recursion.
 
     Args:
         models: the motion models.
-        transition_matrix: ``[r, r]`` Markov matrix (None for a single Kalman filter).
+        transition_matrix: ``[r, r]`` Markov matrix.
         initial_probabilities: ``[r]`` mode probabilities at a track's start.
-        carry: the previous step's ``IMM_*`` (or posterior) state keys, ``[N, ...]``, or None.
+        carry: the previous step's ``IMM_*`` state keys, ``[N, ...]``, or None.
+        wanted: the outputs to return (default all).
 
     Returns:
-        The schema's outputs stacked over time, ``[N, T, ...]``, keyed like the reference step's.
+        The wanted outputs stacked over time, ``[N, T, ...]``, keyed like the reference step's.
+
+    Raises:
+        Unfactorable: where an innovation covariance is not positive definite (the caller
+            falls back to the reference step, which repairs such tracks in float64).
     """
-    n, steps, n_points = z.shape[0], z.shape[1], z.shape[2]
+    wanted = set(OUT_KEYS if wanted is None else wanted)
+    n, steps = z.shape[0], z.shape[1]
     r, dtype = len(models), z.dtype
     init_state, init_cov, used = initial_estimate(z, R, mask, initial_acceleration_variance)
     updates = mask & ~(used & is_init[..., None])
+    fused_z, fused_R, any_point = fused_measurement(z, R, updates)
+    # Which steps restart a track or miss a point anywhere in the batch (one host sync): the
+    # other steps skip the selections.
+    restarts, gaps = torch.stack([is_init.any(0), (~any_point).any(0)]).tolist()
     safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
     transition = torch.stack([m.transition(safe_dt) for m in models], 2)  # [N, T, r, 6, 6], built once
     process_noise = torch.stack([m.process_noise(safe_dt) for m in models], 2)
-    single = transition_matrix is None
-    if not single:
-        transition_matrix = transition_matrix.to(dtype)
-        init_probs = initial_probabilities.to(dtype).expand(n, r)
-    else:
-        init_probs = torch.ones(n, 1, dtype=dtype, device=z.device)
+    transition_matrix = transition_matrix.to(dtype)
+    init_probs = initial_probabilities.to(dtype).expand(n, r)
     if carry:
-        if single:
-            probs, states, covs = init_probs, carry[keys.POSTERIOR_STATE][:, None], carry[keys.POSTERIOR_COVARIANCE][:, None]
-        else:
-            probs, states, covs = carry[keys.IMM_PROBABILITIES], carry[keys.IMM_STATE], carry[keys.IMM_COVARIANCE]
-    else:
-        probs = states = covs = None
+        probs, states, covs = carry[keys.IMM_PROBABILITIES], carry[keys.IMM_STATE], carry[keys.IMM_COVARIANCE]
     tiny = torch.finfo(dtype).tiny
-    out = {k: [] for k in ("prior_state", "prior_cov", "state", "cov", "residual", "innovation_cov", "log_likelihood",
-                           "c_bar", "probs", "states", "covs")}
+    failures = []
+    out = {k: [] for k in ("c_bar", "prior_states", "prior_covs", "probs", "states", "covs")}
     for t in range(steps):
         start = init_state[:, t, None].expand(n, r, 6), init_cov[:, t, None].expand(n, r, 6, 6)
-        if states is None:
+        if t == 0 and not carry:
             c_bar, states, covs = init_probs, *start
         else:
-            if single:
-                c_bar, mixed_states, mixed_covs = probs, states, covs
-            else:
-                c_bar, mixed_states, mixed_covs = mix(probs, states, covs, transition_matrix)
-            predicted, predicted_cov = predict(mixed_states, mixed_covs, transition[:, t], process_noise[:, t])
-            restart = is_init[:, t]
-            c_bar = torch.where(restart[:, None], init_probs, c_bar)
-            states = torch.where(restart[:, None, None], start[0], predicted)
-            covs = torch.where(restart[:, None, None, None], start[1], predicted_cov)
-        prior_state, prior_cov = combine(c_bar, states, covs)
-        log_weights = c_bar.clamp_min(tiny).log()
-        residuals, innovation_covs, log_likelihoods = [], [], []
-        for point in range(n_points):
-            valid = updates[:, t, point]
-            before = states
-            states, covs, _, S, model_log_likelihood = update(
-                states, covs, z[:, t, None, point], R[:, t, None, point], valid[:, None].expand(n, r))
-            # The mixture's predictive moments for this point, for NIS and its likelihood.
-            predicted_z, innovation_cov = combine(log_weights.exp(), before[..., :N_OBS], S)
-            residuals.append(torch.where(valid[:, None], z[:, t, point] - predicted_z, 0.0))
-            innovation_covs.append(innovation_cov)
-            joint = log_weights + model_log_likelihood
-            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
-            log_weights = torch.where(valid[:, None], torch.log_softmax(joint, -1), log_weights)
-        probs = log_weights.exp()
-        state, cov = combine(probs, states, covs)
-        for key, value in (("prior_state", prior_state), ("prior_cov", prior_cov), ("state", state), ("cov", cov),
-                           ("residual", torch.stack(residuals, 1)), ("innovation_cov", torch.stack(innovation_covs, 1)),
-                           ("log_likelihood", torch.stack(log_likelihoods, 1)), ("c_bar", c_bar), ("probs", probs),
-                           ("states", states), ("covs", covs)):
+            c_bar, mixed_states, mixed_covs = mix(probs, states, covs, transition_matrix)
+            states, covs = predict(mixed_states, mixed_covs, transition[:, t], process_noise[:, t])
+            if restarts[t]:
+                restart = is_init[:, t]
+                c_bar = torch.where(restart[:, None], init_probs, c_bar)
+                states = torch.where(restart[:, None, None], start[0], states)
+                covs = torch.where(restart[:, None, None, None], start[1], covs)
+        for key, value in (("c_bar", c_bar), ("prior_states", states), ("prior_covs", covs)):
             out[key].append(value)
+        valid = any_point[:, t, None].expand(n, r) if gaps[t] else None
+        states, covs, _, _, model_log_likelihood, failed = update(states, covs, fused_z[:, t, None], fused_R[:, t, None], valid)
+        failures.append(failed)
+        log_weights = torch.log_softmax(c_bar.clamp_min(tiny).log() + model_log_likelihood, -1)
+        probs = log_weights.exp() if valid is None else torch.where(valid, log_weights.exp(), c_bar)
+        for key, value in (("probs", probs), ("states", states), ("covs", covs)):
+            out[key].append(value)
+    if bool(torch.stack(failures).any()):
+        raise Unfactorable("innovation covariance not positive definite")
     stacked = {k: torch.stack(v, 1) for k, v in out.items()}
-    result = {
-        keys.PRIOR_STATE: stacked["prior_state"], keys.PRIOR_COVARIANCE: stacked["prior_cov"],
-        keys.POSTERIOR_STATE: stacked["state"], keys.POSTERIOR_COVARIANCE: stacked["cov"],
-        keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(stacked["cov"], dtype=torch.bool),
-        keys.INNOVATION_RESIDUAL: stacked["residual"], keys.INNOVATION_COVARIANCE: stacked["innovation_cov"],
-        keys.INNOVATION_LOG_LIKELIHOOD: stacked["log_likelihood"], keys.INNOVATION_MASK: updates,
-    }
-    if not single:
-        result.update({keys.IMM_PRIOR_PROBABILITIES: stacked["c_bar"], keys.IMM_PROBABILITIES: stacked["probs"],
-                       keys.IMM_STATE: stacked["states"], keys.IMM_COVARIANCE: stacked["covs"]})
-    return result
+    result = {keys.INNOVATION_MASK: updates, keys.IMM_PRIOR_PROBABILITIES: stacked["c_bar"],
+              keys.IMM_PROBABILITIES: stacked["probs"], keys.IMM_STATE: stacked["states"], keys.IMM_COVARIANCE: stacked["covs"]}
+    if wanted & {keys.PRIOR_STATE, keys.PRIOR_COVARIANCE}:  # the mixtures, all steps at once
+        result[keys.PRIOR_STATE], result[keys.PRIOR_COVARIANCE] = combine(stacked["c_bar"], stacked["prior_states"],
+                                                                         stacked["prior_covs"])
+    result[keys.POSTERIOR_STATE], result[keys.POSTERIOR_COVARIANCE] = combine(stacked["probs"], stacked["states"],
+                                                                             stacked["covs"])
+    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones_like(result[keys.POSTERIOR_COVARIANCE], dtype=torch.bool)
+    if wanted & set(INNOVATION_KEYS):
+        result.update(point_innovations(stacked["c_bar"], stacked["prior_states"], stacked["prior_covs"], z, R, updates))
+    return {k: v for k, v in result.items() if k in wanted}
+
+
+def point_innovations(c_bar: Tensor, states: Tensor, covs: Tensor, z: Tensor, R: Tensor, updates: Tensor) -> dict[str, Tensor]:
+    """Each point's innovation under the mixture, from every step's prior (``c_bar [N, T, r]``,
+    model-matched ``states``, ``covs`` ``[N, T, r, ...]``; one model for the Kalman filter): the
+    reference step's sequential updates, all steps at once. Returns the residual, the innovation
+    covariance and the log-likelihood of each point ``[N, T, P, ...]``.
+    """
+    log_weights = c_bar.clamp_min(torch.finfo(c_bar.dtype).tiny).log()
+    residuals, covariances, log_likelihoods, failures = [], [], [], []
+    for point in range(z.shape[2]):
+        valid = updates[:, :, point]
+        before = states
+        states, covs, _, S, model_log_likelihood, failed = update(
+            states, covs, z[:, :, None, point], R[:, :, None, point], valid[..., None].expand_as(log_weights))
+        predicted_z, innovation_cov = combine(log_weights.exp(), before[..., :N_OBS], S)
+        joint = log_weights + model_log_likelihood
+        residuals.append(torch.where(valid[..., None], z[:, :, point] - predicted_z, 0.0))
+        covariances.append(innovation_cov)
+        log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
+        log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
+        failures.append(failed)
+    if bool(torch.stack(failures).any()):
+        raise Unfactorable("innovation covariance not positive definite")
+    return {keys.INNOVATION_RESIDUAL: torch.stack(residuals, 2), keys.INNOVATION_COVARIANCE: torch.stack(covariances, 2),
+            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, 2)}

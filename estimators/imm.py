@@ -187,11 +187,11 @@ class IMM(Estimator):
                                    transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None):
         if backends.implementation(self) is not IMM or self.compile or not self.fast_paths_apply():
             return None
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
-                             is_init, self.initial_acceleration_std**2, carry)
+                             is_init, self.initial_acceleration_std**2, carry, wanted)
 
     def step(self, z, R, mask, dt, is_init, state):
         if not self.fast_paths_apply():

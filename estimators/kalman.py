@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import backends, dense, keys, native
+from estimators import backends, dense, keys, native, scan
 from estimators import linalg as la
 from estimators.base import Estimator
 from estimators.measurements import MeasurementModel, PositionVelocity
@@ -228,10 +228,10 @@ class KalmanFilter(Estimator):
         return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry):
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None):
         if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
             return None
-        return dense.run_imm([self.motion], None, None, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry)
+        return scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)
 
     def step(self, z, R, mask, dt, is_init, state):
         if not self.fast_paths_apply():

@@ -207,13 +207,19 @@ def pack(entries, like: Tensor) -> Tensor:
     return out.unflatten(-1, (len(entries), len(entries[0]))) if nested else out
 
 
+def point_information(z: Tensor, R: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """A step's points in information form: ``Σ R⁻¹ [*B, 4, 4]``, ``Σ R⁻¹ z [*B, 4]`` over the
+    real points (0 where none) and where any point was real."""
+    eye = torch.eye(R.shape[-1], dtype=R.dtype, device=R.device)
+    information = torch.linalg.inv(torch.where(mask[..., None, None], R, eye)) * mask[..., None, None]
+    return information.sum(-3), (information @ z.unsqueeze(-1)).sum(-3).squeeze(-1), mask.any(-1)
+
+
 def fused_measurement(z: Tensor, R: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The information-weighted fusion of a step's points: ``z̄ [*B, 4]``, ``R̄ [*B, 4, 4]`` and
     where any point was real. One linear update with them equals the sequential updates."""
+    information, vector, any_point = point_information(z, R, mask)
     eye = torch.eye(R.shape[-1], dtype=R.dtype, device=R.device)
-    information = torch.linalg.inv(torch.where(mask[..., None, None], R, eye)) * mask[..., None, None]
-    any_point = mask.any(-1)
-    total = torch.where(any_point[..., None, None], information.sum(-3), eye)
-    fused_cov = torch.linalg.inv(total)
-    fused_z = (fused_cov @ (information @ z.unsqueeze(-1)).sum(-3)).squeeze(-1)
+    fused_cov = torch.linalg.inv(torch.where(any_point[..., None, None], information, eye))
+    fused_z = (fused_cov @ vector.unsqueeze(-1)).squeeze(-1)
     return fused_z, 0.5 * (fused_cov + fused_cov.mT), any_point

@@ -1,11 +1,13 @@
-"""The dense differentiable path equals the reference step on every output and gradient."""
+"""The fast differentiable paths (the IMM's dense recursion, the Kalman filter's parallel scan)
+equal the reference step on every output and gradient."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, rollout
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, rollout, scan
+from estimators.linalg import Unfactorable
 from estimators.testing import random_sequence
 
 
@@ -46,6 +48,52 @@ def test_dense_path_equals_the_reference_step(make):
                  for out, model in zip(outputs, (fast, reference))]
     for fast_grad, reference_grad in zip(*gradients):
         torch.testing.assert_close(fast_grad, reference_grad, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+@pytest.mark.parametrize("steps", [1, 2, 3, 8, 13])
+def test_fast_path_with_only_the_posterior_state_wanted(make, steps):
+    # What a state loss asks for: the IMM fuses each step's points, the KF skips the priors and
+    # innovations; every sequence length through the scan's odd-even recursion.
+    seq = random_sequence(batch=5, steps=steps, n_points=4, dtype=torch.float64, seed=steps)
+    if steps > 2:
+        is_init = seq[keys.IS_INIT].clone()
+        is_init[1, steps // 2] = True
+        seq[keys.IS_INIT] = is_init
+    fast, reference = make(), _reference(make())
+    wanted = [keys.POSTERIOR_STATE]
+    outputs = [rollout(model, seq, out_keys=wanted) for model in (fast, reference)]
+    assert list(outputs[0].keys(True, True)) == wanted
+    torch.testing.assert_close(outputs[0][keys.POSTERIOR_STATE], outputs[1][keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
+    if steps == 1:
+        return  # a track's first step depends on no parameter
+    gradients = [torch.autograd.grad(out[keys.POSTERIOR_STATE].square().sum(), [p for p in m.parameters() if p.requires_grad])
+                 for out, m in zip(outputs, (fast, reference))]
+    for fast_grad, reference_grad in zip(*gradients):
+        torch.testing.assert_close(fast_grad, reference_grad, rtol=1e-8, atol=1e-10)
+
+
+def test_scan_equals_the_sequential_filter_in_float32():
+    # Training runs in float32: the scan's reassociated products stay close to the recursion.
+    seq = random_sequence(batch=16, steps=100, n_points=4, dtype=torch.float32, seed=21)
+    fast, reference = _kf().float(), _reference(_kf().float())
+    outputs = [rollout(model, seq) for model in (fast, reference)]
+    for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD):
+        torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-3, atol=1e-3, msg=str(key))
+
+
+def test_scan_gradcheck_wrt_noise():
+    seq = random_sequence(batch=2, steps=7, n_points=2, dtype=torch.float64, seed=8)
+    kf = _kf()
+    inputs = [seq[k] for k in (keys.MEASUREMENT_Z, keys.MEASUREMENT_R, keys.MEASUREMENT_MASK, keys.DT)]
+
+    def loss_of(log_std):
+        model = ConstantAcceleration(noise_std=1.0)
+        del model.log_noise_std
+        model.log_noise_std = log_std
+        return _loss(scan.run_kf(model, *inputs, seq[keys.IS_INIT][..., 0], kf.initial_acceleration_std**2))
+
+    assert torch.autograd.gradcheck(loss_of, (torch.tensor(-0.2, dtype=torch.float64, requires_grad=True),))
 
 
 @pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
@@ -96,3 +144,23 @@ def test_training_takes_the_dense_path_and_an_unfactorable_batch_falls_back(monk
     monkeypatch.setattr(dense, "update", unfactorable)
     out = rollout(_imm(), seq)  # redone on the reference path
     torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_imm()), seq)[keys.POSTERIOR_STATE])
+
+
+def test_kf_training_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch):
+    seq = random_sequence(batch=3, steps=6, n_points=2, dtype=torch.float64, seed=9)
+    calls = []
+    real_scan = scan.prefix_scan
+    monkeypatch.setattr(scan, "prefix_scan", lambda items: calls.append(1) or real_scan(items))
+    rollout(_kf(), seq)
+    assert calls
+    real_inverse = torch.linalg.inv_ex
+
+    def failing_inverse(matrix):  # as a singular (I + C J) reports itself
+        inverse, info = real_inverse(matrix)
+        return inverse, torch.ones_like(info)
+
+    monkeypatch.setattr(torch.linalg, "inv_ex", failing_inverse)
+    with pytest.raises(Unfactorable):
+        scan.run_kf(_kf().motion, *_kf()._flat_sequence(seq, None)[0], 4.0)
+    out = rollout(_kf(), seq)  # redone on the reference path
+    torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_kf()), seq)[keys.POSTERIOR_STATE])

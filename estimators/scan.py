@@ -1,0 +1,179 @@
+"""The Kalman filter over whole sequences as a parallel (associative) scan: its fast
+differentiable path.
+
+A linear-Gaussian filter's steps compose associatively (Särkkä and García-Fernández,
+"Temporal parallelization of Bayesian smoothers", IEEE TAC 2021): each step ``k`` is an
+element ``(A, b, C, η, J)`` describing ``p(x_k | x_{k-1}, y_k)`` and the likelihood of ``y_k``
+as a function of ``x_{k-1}``, and the prefix combination of elements ``1..k`` is the filtered
+``N(b, C)``. A prefix scan over ``T`` steps takes ``⌈log₂ T⌉`` rounds of batched 6x6 algebra
+instead of ``T`` sequential steps, so autograd records a few hundred operations per
+sequence, whatever its length, and training is no longer bound by per-step overhead.
+
+Each step's points enter in information form (``Λ = Σ Hᵀ R⁻¹ H``, ``i = Σ Hᵀ R⁻¹ z``): the
+sequential updates of the reference step and one update with the summed information give the
+same posterior (linear model, independent points). The other outputs (priors, per-point
+residuals and innovation covariances, log-likelihoods) follow from the posteriors without
+recursion, vectorised over time, and are computed only when asked for. The results equal the
+reference step's up to rounding (tested on every output and gradient).
+
+Shapes as in :mod:`estimators.dense`: ``z [N, T, P, 4]``, ``R [N, T, P, 4, 4]``, ``mask [N, T, P]``,
+``dt``, ``is_init`` ``[N, T]``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from estimators import dense, kalman, keys  # kalman imports this module: its names are read at run time
+from estimators.linalg import Unfactorable, point_information
+
+N_OBS = keys.MEASUREMENT_DIM
+INNOVATION_KEYS = (keys.INNOVATION_RESIDUAL, keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD)
+PRIOR_KEYS = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE)
+OUT_KEYS = (*PRIOR_KEYS, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.POSTERIOR_COVARIANCE_KNOWN,
+            *INNOVATION_KEYS, keys.INNOVATION_MASK)
+
+
+def elements(start: Tensor, start_state: Tensor, start_cov: Tensor, transition: Tensor, process_noise: Tensor,
+             information: Tensor, vector: Tensor) -> tuple[Tensor, ...]:
+    """Each step's filtering element ``(A, b, C, η, J)``.
+
+    A step that starts a track (``start``, from ``N(start_state, start_cov)``) forgets the
+    past: ``A = 0``, ``(b, C)`` its posterior, ``η = 0``, ``J = 0``. Any other step predicts
+    with ``F``, ``Q`` from a known ``x_{k-1}`` and updates with ``(Λ, i)``: with
+    ``M = (I + QΛ)⁻¹``, ``A = M F``, ``b = M Q i``, ``C = M Q``, ``η = Fᵀ Mᵀ i``, ``J = Fᵀ Mᵀ Λ F``
+    (no inverse of ``Q``, which is singular for these models).
+    """
+    eye = torch.eye(transition.shape[-1], dtype=transition.dtype, device=transition.device)
+    s = start[..., None, None]
+    prior_cov = torch.where(s, start_cov, process_noise)
+    gain_factor, info = torch.linalg.inv_ex(eye + prior_cov @ information)  # M
+    covariance = gain_factor @ prior_cov
+    covariance = 0.5 * (covariance + covariance.mT)
+    mean = (covariance @ vector.unsqueeze(-1)).squeeze(-1)
+    mean = mean + torch.where(start[..., None], (gain_factor @ start_state.unsqueeze(-1)).squeeze(-1), 0.0)
+    predicted = gain_factor @ transition
+    weighted = transition.mT @ gain_factor.mT  # Fᵀ Mᵀ
+    A = torch.where(s, 0.0, predicted)
+    eta = torch.where(start[..., None], 0.0, (weighted @ vector.unsqueeze(-1)).squeeze(-1))
+    J = torch.where(s, 0.0, weighted @ information @ transition)
+    return (A, mean, covariance, eta, 0.5 * (J + J.mT)), info
+
+
+def combine(first: tuple[Tensor, ...], second: tuple[Tensor, ...]) -> tuple[tuple[Tensor, ...], Tensor]:
+    """The element of ``first`` followed by ``second`` (the paper's filtering operator), and
+    whether an inverse failed."""
+    A1, b1, C1, eta1, J1 = first
+    _, _, _, eta2, J2 = second
+    b, C, W, A2W, failed = absorb(b1, C1, second)
+    A1tWt = A1.mT @ W.mT  # (I + J₂C₁)⁻¹ = Wᵀ
+    eta = (A1tWt @ (eta2 - (J2 @ b1.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1) + eta1
+    J = A1tWt @ J2 @ A1 + J1
+    return (A2W @ A1, b, C, eta, 0.5 * (J + J.mT)), failed
+
+
+def absorb(b1: Tensor, C1: Tensor, second: tuple[Tensor, ...]):
+    """The mean and covariance of :func:`combine`: all of it where ``first`` is a filtered
+    prefix (``A₁ = 0``: its ``η``, ``J`` never matter). Also returns ``W = (I + C₁J₂)⁻¹``,
+    ``A₂W`` and whether the inverse failed."""
+    A2, b2, C2, eta2, J2 = second
+    eye = torch.eye(C1.shape[-1], dtype=C1.dtype, device=C1.device)
+    W, info = torch.linalg.inv_ex(eye + C1 @ J2)
+    A2W = A2 @ W
+    b = (A2W @ (b1 + (C1 @ eta2.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1) + b2
+    C = A2W @ C1 @ A2.mT + C2
+    return b, 0.5 * (C + C.mT), W, A2W, (info != 0).any()
+
+
+def prefix_scan(items: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    """The filtered mean and covariance of every prefix of ``items`` along dim 1, and whether
+    an inverse failed; the first element must start every track (``A = 0``).
+
+    Odd-even recursive, as Blelloch's work-efficient scan: about ``2T`` combinations in
+    ``2⌈log₂ T⌉`` rounds (the pairs combined, their prefixes by recursion, the even steps
+    absorbed into the prefix before them).
+    """
+    steps = items[0].shape[1]
+    if steps == 1:
+        return items[1], items[2], torch.zeros((), dtype=torch.bool, device=items[1].device)
+    pairs = steps // 2
+    combined, pair_failed = combine(tuple(x[:, 0:2 * pairs:2] for x in items), tuple(x[:, 1:2 * pairs:2] for x in items))
+    odd_mean, odd_cov, sub_failed = prefix_scan(combined)  # the prefixes up to steps 1, 3, 5, ...
+    before = (steps - 1) // 2  # even steps 2, 4, ...: the prefix up to the step before, then the step
+    even_mean, even_cov, _, _, even_failed = absorb(odd_mean[:, :before], odd_cov[:, :before],
+                                                    tuple(x[:, 2::2] for x in items))
+    return (_weave(items[1][:, :1], even_mean, odd_mean), _weave(items[2][:, :1], even_cov, odd_cov),
+            pair_failed | sub_failed | even_failed)
+
+
+def _weave(first: Tensor, later_even: Tensor, odd: Tensor) -> Tensor:
+    """Steps ``0, 1, 2, ...`` from step 0, the even steps after it and the odd steps."""
+    even = torch.cat([first, later_even], 1)
+    pairs = odd.shape[1]
+    woven = torch.stack([even[:, :pairs], odd], 2).flatten(1, 2)
+    return torch.cat([woven, even[:, pairs:]], 1)
+
+
+def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
+           carry: dict | None = None, wanted=None) -> dict[str, Tensor]:
+    """The Kalman filter with motion ``model`` over whole sequences; the outputs in ``wanted``
+    (default all of the schema's), stacked over time ``[N, T, ...]``, keyed like the reference step's.
+
+    Raises:
+        Unfactorable: where a step's algebra cannot be factored (the caller falls back to the
+            reference step, which repairs such tracks in float64).
+    """
+    wanted = set(OUT_KEYS if wanted is None else wanted)
+    n, steps = z.shape[:2]
+    init_state, init_cov, used = kalman.initial_estimate(z, R, mask, initial_acceleration_variance)
+    updates = mask & ~(used & is_init[..., None])
+    safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
+    transition, process_noise = model.transition(safe_dt), model.process_noise(safe_dt)  # [N, T, 6, 6]
+    start = is_init.clone()
+    if carry:
+        # A carried track's first step starts from its prediction.
+        previous_state, previous_cov = carry[keys.POSTERIOR_STATE], carry[keys.POSTERIOR_COVARIANCE]
+        carried_state, carried_cov = dense.predict(previous_state, previous_cov, transition[:, 0], process_noise[:, 0])
+        first = is_init[:, 0]
+        init_state = torch.cat([torch.where(first[:, None], init_state[:, 0], carried_state)[:, None], init_state[:, 1:]], 1)
+        init_cov = torch.cat([torch.where(first[:, None, None], init_cov[:, 0], carried_cov)[:, None], init_cov[:, 1:]], 1)
+        start[:, 0] = True
+    information, vector, _ = point_information(z, R, updates)
+    pad = transition.shape[-1] - N_OBS  # H = [I₄ 0]: Hᵀ Λ H and Hᵀ i
+    information, vector = F.pad(information, (0, pad, 0, pad)), F.pad(vector, (0, pad))
+    items, info = elements(start, init_state, init_cov, transition, process_noise, information, vector)
+    state, cov, scan_failed = prefix_scan(items)
+    if bool(scan_failed | (info != 0).any()):
+        raise Unfactorable("a step's information could not be combined")
+    out = {keys.POSTERIOR_STATE: state, keys.POSTERIOR_COVARIANCE: cov, keys.INNOVATION_MASK: updates,
+           keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(cov, dtype=torch.bool)}
+    if wanted & {*PRIOR_KEYS, *INNOVATION_KEYS}:
+        # The prior of step k is step k-1's posterior predicted (or the track's start).
+        predicted_state, predicted_cov = dense.predict(state[:, :-1], cov[:, :-1], transition[:, 1:], process_noise[:, 1:])
+        s = start[:, 1:]
+        prior_state = torch.cat([init_state[:, :1], torch.where(s[..., None], init_state[:, 1:], predicted_state)], 1)
+        prior_cov = torch.cat([init_cov[:, :1], torch.where(s[..., None, None], init_cov[:, 1:], predicted_cov)], 1)
+        out.update({keys.PRIOR_STATE: prior_state, keys.PRIOR_COVARIANCE: prior_cov})
+    if wanted & set(INNOVATION_KEYS):
+        out.update(_innovations(out[keys.PRIOR_STATE], out[keys.PRIOR_COVARIANCE], z, R, updates))
+    return {k: v for k, v in out.items() if k in wanted}
+
+
+def _innovations(prior_state: Tensor, prior_cov: Tensor, z: Tensor, R: Tensor, updates: Tensor) -> dict[str, Tensor]:
+    """Each point's residual, innovation covariance and log-likelihood of the sequential
+    updates from every step's prior, all steps at once."""
+    residuals, covariances, log_likelihoods = [], [], []
+    failed = torch.zeros((), dtype=torch.bool, device=z.device)
+    x, P = prior_state, prior_cov
+    for point in range(z.shape[2]):
+        x, P, residual, S, log_likelihood, not_factored = dense.update(x, P, z[:, :, point], R[:, :, point], updates[:, :, point])
+        residuals.append(residual)
+        covariances.append(S)
+        log_likelihoods.append(log_likelihood)
+        failed = failed | not_factored
+    if bool(failed):
+        raise Unfactorable("innovation covariance not positive definite")
+    return {keys.INNOVATION_RESIDUAL: torch.stack(residuals, 2), keys.INNOVATION_COVARIANCE: torch.stack(covariances, 2),
+            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, 2)}
