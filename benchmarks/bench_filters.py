@@ -23,6 +23,8 @@ Prints a table and writes JSON (default benchmarks/results/filters.json).
 
 from __future__ import annotations
 
+import recipes  # noqa: F401  (first: the product's process settings, as under the kalmanbench command)
+
 import argparse
 import json
 import platform

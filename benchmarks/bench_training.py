@@ -17,6 +17,8 @@ Usage::
 
 from __future__ import annotations
 
+import recipes  # noqa: F401  (first: the product's process settings, as under the kalmanbench command)
+
 import argparse
 import json
 import platform
