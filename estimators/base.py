@@ -124,6 +124,18 @@ class Estimator(TensorDictModuleBase):
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
 
+    def _whole_sequence_checked(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
+        """The whole-sequence torch path for inference, None where a float32 posterior is not
+        positive definite and ``float64_fallback`` is on: the step path then repairs those
+        tracks in float64, as it would have step by step."""
+        repairs = self.float64_fallback and sequence.get(keys.MEASUREMENT_Z).dtype != torch.float64
+        out = self._differentiable_sequence(sequence, state, [*wanted, *self.factorable_keys] if repairs else wanted)
+        if out is None or not repairs:
+            return out
+        if not all(bool(linalg.is_positive_definite(out[k]).all()) for k in self.factorable_keys):
+            return None
+        return {k: out[k] for k in wanted}
+
     def _check_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None) -> None:
         """A whole sequence's inputs checked once (unless ``validate`` is off); without ``state``
         its first step must start every track."""
@@ -196,10 +208,14 @@ class Estimator(TensorDictModuleBase):
         (None: all of :attr:`out_keys`)."""
         wanted = self.out_keys if out_keys is None else list(out_keys)
         self._check_sequence(sequence, state)  # once for the whole sequence: no path checks a step again
-        if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
-            fast = self._differentiable_sequence(sequence, state, wanted)
-        else:
+        # Without gradients the kernels, else (CUDA, no compiler, the oracle) the whole-sequence
+        # torch path; with gradients that path; step by step where neither applies.
+        if not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
             fast = self._native_sequence(sequence, state, wanted)
+            if fast is None and self.native:
+                fast = self._whole_sequence_checked(sequence, state, wanted)
+        else:
+            fast = self._differentiable_sequence(sequence, state, wanted)
         if fast is not None:
             return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
         outputs, carried = [], state

@@ -89,6 +89,30 @@ def predict(states: Tensor, covariances: Tensor, transition: Tensor, process_noi
     return (transition @ states.unsqueeze(-1)).squeeze(-1), 0.5 * (predicted_cov + predicted_cov.mT)
 
 
+def widened(*values):
+    """Each floating tensor (or dict of them) in float64, others as they are.
+
+    The whole-sequence paths reassociate the reference step's algebra (a scan's products over
+    many steps; each step's points fused by inverting their R), and on real clusters, whose
+    Doppler-only velocity makes R nearly singular (cond ~1e4), that loses far more in float32
+    than the sequential step does: on the default study's validation windows, in float32, the
+    scan missed the float64 filter by up to 465 m, the step by 0.3-0.9 m. So the scan computes
+    in float64 throughout (the recursion's per-op overhead dominates: about 13% slower) and
+    the IMM fuses its points in float64 (its recursion in float32 then misses by 4 cm at
+    worst); outputs are cast back to the inputs' dtype (:func:`narrowed`).
+    """
+    def widen(value):
+        if isinstance(value, dict):
+            return {k: widen(v) for k, v in value.items()}
+        return value.double() if torch.is_tensor(value) and value.is_floating_point() else value
+    return tuple(widen(v) for v in values)
+
+
+def narrowed(outputs: dict, dtype: torch.dtype) -> dict:
+    """The floating ``outputs`` cast back to ``dtype``."""
+    return {k: v.to(dtype) if v.is_floating_point() else v for k, v in outputs.items()}
+
+
 INNOVATION_KEYS = (keys.INNOVATION_RESIDUAL, keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD)
 OUT_KEYS = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE,
             keys.POSTERIOR_COVARIANCE_KNOWN, *INNOVATION_KEYS, keys.INNOVATION_MASK, keys.IMM_PRIOR_PROBABILITIES,
@@ -122,11 +146,12 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
             falls back to the reference step, which repairs such tracks in float64).
     """
     wanted = set(OUT_KEYS if wanted is None else wanted)
-    n, steps = z.shape[0], z.shape[1]
-    r, dtype = len(models), z.dtype
+    dtype = z.dtype
+    n, steps, r = z.shape[0], z.shape[1], len(models)
     init_state, init_cov, used = initial_estimate(z, R, mask, initial_acceleration_variance)
     updates = mask & ~(used & is_init[..., None])
-    fused_z, fused_R, any_point = fused_measurement(z, R, updates)
+    fused_z, fused_R, any_point = fused_measurement(*widened(z, R), updates)  # in float64: see widened()
+    fused_z, fused_R = fused_z.to(dtype), fused_R.to(dtype)
     # Which steps restart a track or miss a point anywhere in the batch (one host sync): the
     # other steps skip the selections.
     restarts, gaps = torch.stack([is_init.any(0), (~any_point).any(0)]).tolist()

@@ -37,14 +37,15 @@ OUT_KEYS = (*PRIOR_KEYS, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.P
 
 
 def elements(start: Tensor, start_state: Tensor, start_cov: Tensor, transition: Tensor, process_noise: Tensor,
-             information: Tensor, vector: Tensor) -> tuple[Tensor, ...]:
+             information: Tensor, vector: Tensor, control: Tensor | None = None) -> tuple[Tensor, ...]:
     """Each step's filtering element ``(A, b, C, η, J)``.
 
     A step that starts a track (``start``, from ``N(start_state, start_cov)``) forgets the
     past: ``A = 0``, ``(b, C)`` its posterior, ``η = 0``, ``J = 0``. Any other step predicts
-    with ``F``, ``Q`` from a known ``x_{k-1}`` and updates with ``(Λ, i)``: with
-    ``M = (I + QΛ)⁻¹``, ``A = M F``, ``b = M Q i``, ``C = M Q``, ``η = Fᵀ Mᵀ i``, ``J = Fᵀ Mᵀ Λ F``
-    (no inverse of ``Q``, which is singular for these models).
+    ``F x_{k-1} + c`` (``c`` a known input, ``control``, or 0) with noise ``Q`` from a known
+    ``x_{k-1}`` and updates with ``(Λ, i)``: with ``M = (I + QΛ)⁻¹``, ``A = M F``,
+    ``b = M (Q i + c)``, ``C = M Q``, ``η = Fᵀ Mᵀ (i − Λ c)``, ``J = Fᵀ Mᵀ Λ F`` (no inverse of
+    ``Q``, which is singular for these models).
     """
     eye = torch.eye(transition.shape[-1], dtype=transition.dtype, device=transition.device)
     s = start[..., None, None]
@@ -52,11 +53,13 @@ def elements(start: Tensor, start_state: Tensor, start_cov: Tensor, transition: 
     gain_factor, info = torch.linalg.inv_ex(eye + prior_cov @ information)  # M
     covariance = gain_factor @ prior_cov
     covariance = 0.5 * (covariance + covariance.mT)
-    mean = (covariance @ vector.unsqueeze(-1)).squeeze(-1)
-    mean = mean + torch.where(start[..., None], (gain_factor @ start_state.unsqueeze(-1)).squeeze(-1), 0.0)
+    offset = torch.where(start[..., None], start_state, 0.0 if control is None else control)
+    mean = (covariance @ vector.unsqueeze(-1) + gain_factor @ offset.unsqueeze(-1)).squeeze(-1)
     predicted = gain_factor @ transition
     weighted = transition.mT @ gain_factor.mT  # Fᵀ Mᵀ
     A = torch.where(s, 0.0, predicted)
+    if control is not None:
+        vector = vector - (information @ control.unsqueeze(-1)).squeeze(-1)
     eta = torch.where(start[..., None], 0.0, (weighted @ vector.unsqueeze(-1)).squeeze(-1))
     J = torch.where(s, 0.0, weighted @ information @ transition)
     return (A, mean, covariance, eta, 0.5 * (J + J.mT)), info
@@ -117,17 +120,25 @@ def _weave(first: Tensor, later_even: Tensor, odd: Tensor) -> Tensor:
 
 
 def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
-           carry: dict | None = None, wanted=None) -> dict[str, Tensor]:
-    """The Kalman filter with motion ``model`` over whole sequences; the outputs in ``wanted``
+           carry: dict | None = None, wanted=None, control: Tensor | None = None,
+           start_acceleration: Tensor | None = None) -> dict[str, Tensor]:
+    """The Kalman filter with motion ``model`` over whole sequences (in float64, see
+    :func:`~estimators.dense.widened`); the outputs in ``wanted``
     (default all of the schema's), stacked over time ``[N, T, ...]``, keyed like the reference step's.
+
+    ``control [N, T, 6]`` is a known input added to each step's prediction, and
+    ``start_acceleration [N, T, 2]`` a known acceleration a track starts with (the oracle's).
 
     Raises:
         Unfactorable: where a step's algebra cannot be factored (the caller falls back to the
             reference step, which repairs such tracks in float64).
     """
     wanted = set(OUT_KEYS if wanted is None else wanted)
-    n, steps = z.shape[:2]
+    dtype = z.dtype
+    z, R, dt, carry, control, start_acceleration = dense.widened(z, R, dt, carry, control, start_acceleration)
     init_state, init_cov, used = kalman.initial_estimate(z, R, mask, initial_acceleration_variance)
+    if start_acceleration is not None:
+        init_state = torch.cat([init_state[..., :keys.ACCELERATION.start], start_acceleration], -1)
     updates = mask & ~(used & is_init[..., None])
     safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
     transition, process_noise = model.transition(safe_dt), model.process_noise(safe_dt)  # [N, T, 6, 6]
@@ -136,6 +147,8 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
         # A carried track's first step starts from its prediction.
         previous_state, previous_cov = carry[keys.POSTERIOR_STATE], carry[keys.POSTERIOR_COVARIANCE]
         carried_state, carried_cov = dense.predict(previous_state, previous_cov, transition[:, 0], process_noise[:, 0])
+        if control is not None:
+            carried_state = carried_state + control[:, 0]
         first = is_init[:, 0]
         init_state = torch.cat([torch.where(first[:, None], init_state[:, 0], carried_state)[:, None], init_state[:, 1:]], 1)
         init_cov = torch.cat([torch.where(first[:, None, None], init_cov[:, 0], carried_cov)[:, None], init_cov[:, 1:]], 1)
@@ -143,7 +156,7 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
     information, vector, _ = point_information(z, R, updates)
     pad = transition.shape[-1] - N_OBS  # H = [I₄ 0]: Hᵀ Λ H and Hᵀ i
     information, vector = F.pad(information, (0, pad, 0, pad)), F.pad(vector, (0, pad))
-    items, info = elements(start, init_state, init_cov, transition, process_noise, information, vector)
+    items, info = elements(start, init_state, init_cov, transition, process_noise, information, vector, control)
     state, cov, scan_failed = prefix_scan(items)
     if bool(scan_failed | (info != 0).any()):
         raise Unfactorable("a step's information could not be combined")
@@ -152,28 +165,14 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
     if wanted & {*PRIOR_KEYS, *INNOVATION_KEYS}:
         # The prior of step k is step k-1's posterior predicted (or the track's start).
         predicted_state, predicted_cov = dense.predict(state[:, :-1], cov[:, :-1], transition[:, 1:], process_noise[:, 1:])
+        if control is not None:
+            predicted_state = predicted_state + control[:, 1:]
         s = start[:, 1:]
         prior_state = torch.cat([init_state[:, :1], torch.where(s[..., None], init_state[:, 1:], predicted_state)], 1)
         prior_cov = torch.cat([init_cov[:, :1], torch.where(s[..., None, None], init_cov[:, 1:], predicted_cov)], 1)
         out.update({keys.PRIOR_STATE: prior_state, keys.PRIOR_COVARIANCE: prior_cov})
-    if wanted & set(INNOVATION_KEYS):
-        out.update(_innovations(out[keys.PRIOR_STATE], out[keys.PRIOR_COVARIANCE], z, R, updates))
-    return {k: v for k, v in out.items() if k in wanted}
-
-
-def _innovations(prior_state: Tensor, prior_cov: Tensor, z: Tensor, R: Tensor, updates: Tensor) -> dict[str, Tensor]:
-    """Each point's residual, innovation covariance and log-likelihood of the sequential
-    updates from every step's prior, all steps at once."""
-    residuals, covariances, log_likelihoods = [], [], []
-    failed = torch.zeros((), dtype=torch.bool, device=z.device)
-    x, P = prior_state, prior_cov
-    for point in range(z.shape[2]):
-        x, P, residual, S, log_likelihood, not_factored = dense.update(x, P, z[:, :, point], R[:, :, point], updates[:, :, point])
-        residuals.append(residual)
-        covariances.append(S)
-        log_likelihoods.append(log_likelihood)
-        failed = failed | not_factored
-    if bool(failed):
-        raise Unfactorable("innovation covariance not positive definite")
-    return {keys.INNOVATION_RESIDUAL: torch.stack(residuals, 2), keys.INNOVATION_COVARIANCE: torch.stack(covariances, 2),
-            keys.INNOVATION_LOG_LIKELIHOOD: torch.stack(log_likelihoods, 2)}
+    if wanted & set(INNOVATION_KEYS):  # the IMM's, with one model of weight 1: the same algebra
+        one = torch.ones_like(dt)[..., None]
+        out.update(dense.point_innovations(one, out[keys.PRIOR_STATE][:, :, None], out[keys.PRIOR_COVARIANCE][:, :, None],
+                                           z, R, updates))
+    return dense.narrowed({k: v for k, v in out.items() if k in wanted}, dtype)

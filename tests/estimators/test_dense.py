@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, rollout, scan
+from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, dense, keys,
+                        rollout, scan)
 from estimators.linalg import Unfactorable
 from estimators.testing import random_sequence
 
@@ -80,6 +81,24 @@ def test_scan_equals_the_sequential_filter_in_float32():
     outputs = [rollout(model, seq) for model in (fast, reference)]
     for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD):
         torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-3, atol=1e-3, msg=str(key))
+
+
+@torch.no_grad()
+def test_oracle_sequence_on_the_scan_equals_its_steps():
+    # The true acceleration as a known input of the scan; no kernel serves the oracle.
+    seq = random_sequence(batch=5, steps=12, n_points=3, dtype=torch.float64, seed=4)
+    is_init = seq[keys.IS_INIT].clone()
+    is_init[2, 6] = True
+    seq[keys.IS_INIT] = is_init
+    fast, reference = OracleFilter().double(), OracleFilter().double()
+    reference._differentiable_sequence = lambda *args: None
+    whole = rollout(reference, seq)
+    outputs = rollout(fast, seq)
+    for key in whole.keys(True, True):
+        torch.testing.assert_close(outputs[key], whole[key], rtol=1e-10, atol=1e-10, msg=str(key))
+    first = rollout(fast, seq[:, :5])
+    second = rollout(fast, seq[:, 5:], state=first[:, -1])
+    torch.testing.assert_close(torch.cat([first, second], 1)[keys.POSTERIOR_STATE], whole[keys.POSTERIOR_STATE])
 
 
 def test_scan_gradcheck_wrt_noise():
@@ -164,3 +183,48 @@ def test_kf_training_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch)
         scan.run_kf(_kf().motion, *_kf()._flat_sequence(seq, None)[0], 4.0)
     out = rollout(_kf(), seq)  # redone on the reference path
     torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_kf()), seq)[keys.POSTERIOR_STATE])
+
+
+@torch.no_grad()
+def test_inference_defers_a_non_factorable_float32_posterior_to_the_step_repair():
+    # Without gradients the whole-sequence path serves where no kernel does (the oracle here),
+    # but a float32 posterior that is not positive definite goes to the step path, which
+    # repairs such tracks in float64.
+    seq = random_sequence(batch=3, steps=6, n_points=2, seed=9)
+    oracle, reference = OracleFilter(), OracleFilter()
+    real = oracle._differentiable_sequence
+
+    def broken(*args):
+        out = real(*args)
+        out[keys.POSTERIOR_COVARIANCE] = -out[keys.POSTERIOR_COVARIANCE]
+        return out
+
+    oracle._differentiable_sequence = broken
+    reference._differentiable_sequence = lambda *args: None
+    out, expected = rollout(oracle, seq), rollout(reference, seq)
+    assert torch.equal(out[keys.POSTERIOR_COVARIANCE], expected[keys.POSTERIOR_COVARIANCE])
+
+
+def test_fast_paths_in_float32_with_a_nearly_singular_velocity_covariance():
+    # Real clusters measure velocity by Doppler along one direction: R's velocity block has
+    # variances ~4000 and ~0.25 (cond ~1e4). Reassociated in float32 the scan missed the
+    # float64 filter by hundreds of metres there and the IMM's float32 point fusion by metres;
+    # the step itself misses by ~0.3-0.9 m. Both fast paths must stay within centimetres.
+    seq = random_sequence(batch=32, steps=100, n_points=4, dtype=torch.float64, seed=17)
+    angle = torch.rand(seq.batch_size, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * torch.pi
+    rotation = torch.stack([torch.stack([angle.cos(), -angle.sin()], -1), torch.stack([angle.sin(), angle.cos()], -1)], -2)
+    velocity = rotation @ torch.diag(torch.tensor([4000.0, 0.25], dtype=torch.float64)) @ rotation.mT
+    R = seq[keys.MEASUREMENT_R].clone()
+    R[..., 2:, 2:] = velocity[:, :, None]
+    R[..., :2, 2:] = R[..., 2:, :2] = 0.0
+    seq[keys.MEASUREMENT_R] = R
+    single = seq.clone()
+    for key in single.keys(True, True):
+        if single.get(key).is_floating_point():
+            single.set(key, single.get(key).float())
+    for make in (lambda: KalmanFilter(ConstantAcceleration(0.5, learnable=True)), lambda: _imm().float()):
+        exact = _reference(make().double())
+        with torch.no_grad():
+            expected = rollout(exact, seq, out_keys=[keys.POSTERIOR_STATE])[keys.POSTERIOR_STATE]
+        fast = rollout(make().float(), single, out_keys=[keys.POSTERIOR_STATE])[keys.POSTERIOR_STATE]  # gradients on
+        assert (fast.double() - expected).abs().max() < 0.05

@@ -187,7 +187,8 @@ def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy
             out = rollout(KalmanFilter().double(), seq)
             reference = rollout(KalmanFilter(native=False).double(), seq)
         assert not spy
-        torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=0, atol=0)
+        # Without the kernel the whole-sequence scan runs: the reference step's result up to rounding.
+        torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
         assert not list((tmp_path / "cache").glob("*.tmp")), "a failed build left a partial file"
     finally:
         native._loaded.cache_clear()
@@ -394,6 +395,7 @@ def test_sequence_path_equals_the_step_by_step_rollout(make, dtype):
     real = reference._native_sequence
     fast._native_sequence = lambda *a: calls.append(1) or real.__func__(fast, *a)
     reference._native_sequence = lambda *a: None
+    reference._whole_sequence_checked = lambda *a: None  # step by step, the kernel's step each time
     with torch.no_grad():
         first = fast.run_sequence(seq[..., :7])
         outputs = [torch.cat([first, fast.run_sequence(seq[..., 7:], state=first[..., -1])], -1), rollout(reference, seq)]
