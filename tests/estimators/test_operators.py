@@ -158,7 +158,8 @@ def test_a_failed_build_warns_leaves_no_stale_lock_and_the_torch_path_runs(tmp_p
             warnings.simplefilter("error")
             out = rollout(KalmanFilter().double(), seq)
             reference = rollout(KalmanFilter(native=False).double(), seq)
-        torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=0, atol=0)
+        # Without the kernel the whole-sequence scan runs: the reference step's result up to rounding.
+        torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
     finally:
         monkeypatch.undo()
         native._loaded.cache_clear()
