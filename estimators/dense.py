@@ -113,10 +113,8 @@ def narrowed(outputs: dict, dtype: torch.dtype) -> dict:
     return {k: v.to(dtype) if v.is_floating_point() else v for k, v in outputs.items()}
 
 
-INNOVATION_KEYS = (keys.INNOVATION_RESIDUAL, keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD)
-OUT_KEYS = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE,
-            keys.POSTERIOR_COVARIANCE_KNOWN, *INNOVATION_KEYS, keys.INNOVATION_MASK, keys.IMM_PRIOR_PROBABILITIES,
-            keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
+OUT_KEYS = (*keys.COMMON_OUTPUT_KEYS, keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE,
+            keys.IMM_COVARIANCE)
 
 
 def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z: Tensor, R: Tensor, mask: Tensor,
@@ -197,7 +195,7 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
     result[keys.POSTERIOR_STATE], result[keys.POSTERIOR_COVARIANCE] = combine(stacked["probs"], stacked["states"],
                                                                              stacked["covs"])
     result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones_like(result[keys.POSTERIOR_COVARIANCE], dtype=torch.bool)
-    if wanted & set(INNOVATION_KEYS):
+    if wanted & set(keys.INNOVATION_KEYS):
         result.update(point_innovations(stacked["c_bar"], stacked["prior_states"], stacked["prior_covs"], z, R, updates))
     return {k: v for k, v in result.items() if k in wanted}
 

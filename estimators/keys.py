@@ -110,6 +110,7 @@ COMMON_OUTPUT_KEYS = (
     INNOVATION_LOG_LIKELIHOOD,
     INNOVATION_MASK,
 )
+INNOVATION_KEYS = (INNOVATION_RESIDUAL, INNOVATION_COVARIANCE, INNOVATION_LOG_LIKELIHOOD)  # one entry per point
 
 
 def unbounded_spec(shape: Sequence[int], dtype, device) -> Unbounded:

@@ -5,9 +5,10 @@ A linear-Gaussian filter's steps compose associatively (Särkkä and García-Fer
 "Temporal parallelization of Bayesian smoothers", IEEE TAC 2021): each step ``k`` is an
 element ``(A, b, C, η, J)`` describing ``p(x_k | x_{k-1}, y_k)`` and the likelihood of ``y_k``
 as a function of ``x_{k-1}``, and the prefix combination of elements ``1..k`` is the filtered
-``N(b, C)``. A prefix scan over ``T`` steps takes ``⌈log₂ T⌉`` rounds of batched 6x6 algebra
-instead of ``T`` sequential steps, so autograd records a few hundred operations per
-sequence, whatever its length, and training is no longer bound by per-step overhead.
+``N(b, C)``. A prefix scan over ``T`` steps takes about ``2⌈log₂ T⌉`` rounds of batched 6x6
+algebra instead of ``T`` sequential steps, so autograd records a few hundred operations per
+sequence, whatever its length, and training is no longer bound by per-step overhead. It
+computes in float64 whatever the inputs' dtype (:func:`~estimators.dense.widened` says why).
 
 Each step's points enter in information form (``Λ = Σ Hᵀ R⁻¹ H``, ``i = Σ Hᵀ R⁻¹ z``): the
 sequential updates of the reference step and one update with the summed information give the
@@ -30,15 +31,12 @@ from estimators import dense, kalman, keys  # kalman imports this module: its na
 from estimators.linalg import Unfactorable, point_information
 
 N_OBS = keys.MEASUREMENT_DIM
-INNOVATION_KEYS = (keys.INNOVATION_RESIDUAL, keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD)
 PRIOR_KEYS = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE)
-OUT_KEYS = (*PRIOR_KEYS, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.POSTERIOR_COVARIANCE_KNOWN,
-            *INNOVATION_KEYS, keys.INNOVATION_MASK)
 
 
 def elements(start: Tensor, start_state: Tensor, start_cov: Tensor, transition: Tensor, process_noise: Tensor,
-             information: Tensor, vector: Tensor, control: Tensor | None = None) -> tuple[Tensor, ...]:
-    """Each step's filtering element ``(A, b, C, η, J)``.
+             information: Tensor, vector: Tensor, control: Tensor | None = None) -> tuple[tuple[Tensor, ...], Tensor]:
+    """Each step's filtering element ``(A, b, C, η, J)``, and the inverse's info (0: factored).
 
     A step that starts a track (``start``, from ``N(start_state, start_cov)``) forgets the
     past: ``A = 0``, ``(b, C)`` its posterior, ``η = 0``, ``J = 0``. Any other step predicts
@@ -133,7 +131,7 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
         Unfactorable: where a step's algebra cannot be factored (the caller falls back to the
             reference step, which repairs such tracks in float64).
     """
-    wanted = set(OUT_KEYS if wanted is None else wanted)
+    wanted = set(keys.COMMON_OUTPUT_KEYS if wanted is None else wanted)
     dtype = z.dtype
     z, R, dt, carry, control, start_acceleration = dense.widened(z, R, dt, carry, control, start_acceleration)
     init_state, init_cov, used = kalman.initial_estimate(z, R, mask, initial_acceleration_variance)
@@ -162,7 +160,7 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
         raise Unfactorable("a step's information could not be combined")
     out = {keys.POSTERIOR_STATE: state, keys.POSTERIOR_COVARIANCE: cov, keys.INNOVATION_MASK: updates,
            keys.POSTERIOR_COVARIANCE_KNOWN: torch.ones_like(cov, dtype=torch.bool)}
-    if wanted & {*PRIOR_KEYS, *INNOVATION_KEYS}:
+    if wanted & {*PRIOR_KEYS, *keys.INNOVATION_KEYS}:
         # The prior of step k is step k-1's posterior predicted (or the track's start).
         predicted_state, predicted_cov = dense.predict(state[:, :-1], cov[:, :-1], transition[:, 1:], process_noise[:, 1:])
         if control is not None:
@@ -171,7 +169,7 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
         prior_state = torch.cat([init_state[:, :1], torch.where(s[..., None], init_state[:, 1:], predicted_state)], 1)
         prior_cov = torch.cat([init_cov[:, :1], torch.where(s[..., None, None], init_cov[:, 1:], predicted_cov)], 1)
         out.update({keys.PRIOR_STATE: prior_state, keys.PRIOR_COVARIANCE: prior_cov})
-    if wanted & set(INNOVATION_KEYS):  # the IMM's, with one model of weight 1: the same algebra
+    if wanted & set(keys.INNOVATION_KEYS):  # the IMM's, with one model of weight 1: the same algebra
         one = torch.ones_like(dt)[..., None]
         out.update(dense.point_innovations(one, out[keys.PRIOR_STATE][:, :, None], out[keys.PRIOR_COVARIANCE][:, :, None],
                                            z, R, updates))
