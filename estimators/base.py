@@ -102,10 +102,12 @@ class Estimator(TensorDictModuleBase):
         """
         raise NotImplementedError
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict, wanted=None) -> dict | None:
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict, wanted=None,
+                                extras: dict | None = None) -> dict | None:
         """Whole-sequence outputs ``[N, T, ...]`` on a fast differentiable path (flat ``[N, T]``
-        inputs, ``carry`` the previous step's ``state_keys`` or empty; at least the outputs in
-        ``wanted``, None: all), or None where there is none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
+        inputs, ``carry`` the previous step's ``state_keys`` or empty, ``extras`` the sequence's
+        ``extra_in_keys`` flat ``[N, T, ...]``; at least the outputs in ``wanted``, None: all),
+        or None where there is none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
         step-by-step reference where it raises :class:`~estimators.linalg.Unfactorable`.
         Estimators without one keep this default."""
         return None
@@ -114,9 +116,9 @@ class Estimator(TensorDictModuleBase):
                                  wanted=None) -> dict | None:
         if type(self).differentiable_sequence is Estimator.differentiable_sequence:
             return None
-        inputs, carry = self._flat_sequence(sequence, state)
+        inputs, carry, extras = self._flat_sequence(sequence, state)
         try:
-            outputs = self.differentiable_sequence(*inputs, carry, wanted)
+            outputs = self.differentiable_sequence(*inputs, carry, wanted, extras)
         except linalg.Unfactorable:  # the reference step repairs such tracks in float64
             return None
         if outputs is None:
@@ -145,21 +147,21 @@ class Estimator(TensorDictModuleBase):
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
 
     def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
-        """A (validated) ``[*B, T]`` sequence's step inputs flat ``[N, T, ...]`` and the carried
-        state flat ``[N, ...]``."""
+        """A (validated) ``[*B, T]`` sequence's step inputs flat ``[N, T, ...]``, the carried
+        state flat ``[N, ...]`` and the sequence's ``extra_in_keys`` flat ``[N, T, ...]``."""
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         flat = lambda t: t.reshape(-1, steps, *t.shape[len(batch) + 1:])  # noqa: E731
         inputs = [flat(sequence.get(k)) for k in keys.STEP_INPUT_KEYS]
         inputs[-1] = inputs[-1][..., 0]  # is_init [N, T]
         carry = {} if state is None else {k: state.get(k).reshape(-1, *state.get(k).shape[len(batch):]) for k in self.state_keys}
-        return inputs, carry
+        return inputs, carry, {k: flat(sequence.get(k)) for k in self.extra_in_keys}
 
     def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
         """The no-gradient sequence on the fused kernels, in plain tensors (no tensordict per
         step): :meth:`native_sequence` decides whether it applies. None where it does not."""
         if not self.native or type(self).native_sequence is Estimator.native_sequence or self.extra_in_keys:
             return None
-        inputs, carry = self._flat_sequence(sequence, state)
+        inputs, carry, _ = self._flat_sequence(sequence, state)
         out = self.native_sequence(tuple(inputs), carry, wanted)
         if out is None:
             return None

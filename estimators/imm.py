@@ -187,7 +187,7 @@ class IMM(Estimator):
                                    transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None):
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         if backends.implementation(self) is not IMM or self.compile or not self.fast_paths_apply():
             return None
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,

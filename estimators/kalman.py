@@ -228,7 +228,7 @@ class KalmanFilter(Estimator):
         return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None):
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
             return None
         return scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)

@@ -76,26 +76,20 @@ class OracleFilter(KalmanFilter):
             x[4 + axis] = now[..., axis]
         return x, P
 
-    def _differentiable_sequence(self, sequence, state, wanted=None):
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         """The whole sequence as the Kalman filter's parallel scan, the true acceleration a known
         input: ``F x + c`` with ``c`` the trapezoid's position and velocity increments and the
         acceleration itself (CV's ``F`` zeroes it), the same prediction as :meth:`predict_entries`."""
         if type(self) is not OracleFilter or self.compile:
             return None
-        inputs, carry = self._flat_sequence(sequence, state)
-        batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
-        targets = {k: sequence.get(k).reshape(-1, steps, keys.STATE_DIM) for k in (keys.TARGET_STATE, keys.TARGET_MASK)}
-        now = self._true_acceleration(targets)  # [N, T, 2]
+        now = self._true_acceleration(extras)  # [N, T, 2]
         before = carry.get(ORACLE_ACCELERATION, now[:, 0])[:, None]  # a new track's first step predicts nothing
         mean = 0.5 * (torch.cat([before, now[:, :-1]], 1) + now)
-        dt = inputs[3][..., None]
-        control = torch.stack([0.5 * dt * dt * mean, dt * mean, now], -2).flatten(-2)  # (x, y, vx, vy, ax, ay)
-        try:
-            out = scan.run_kf(self.motion, *inputs, self.initial_acceleration_std**2, carry, wanted, control, now)
-        except scan.Unfactorable:
-            return None
+        step = dt[..., None]
+        control = torch.stack([0.5 * step * step * mean, step * mean, now], -2).flatten(-2)  # (x, y, vx, vy, ax, ay)
+        out = scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted, control, now)
         out[ORACLE_ACCELERATION] = now
-        return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in out.items()}
+        return out
 
     def step(self, z, R, mask, dt, is_init, state):
         out = super().step(z, R, mask, dt, is_init, state)

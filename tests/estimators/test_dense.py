@@ -83,6 +83,10 @@ def test_scan_equals_the_sequential_filter_in_float32():
         torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-3, atol=1e-3, msg=str(key))
 
 
+def _oracle() -> OracleFilter:
+    return OracleFilter().double()
+
+
 @torch.no_grad()
 def test_oracle_sequence_on_the_scan_equals_its_steps():
     # The true acceleration as a known input of the scan; no kernel serves the oracle.
@@ -90,15 +94,10 @@ def test_oracle_sequence_on_the_scan_equals_its_steps():
     is_init = seq[keys.IS_INIT].clone()
     is_init[2, 6] = True
     seq[keys.IS_INIT] = is_init
-    fast, reference = OracleFilter().double(), OracleFilter().double()
-    reference._differentiable_sequence = lambda *args: None
-    whole = rollout(reference, seq)
-    outputs = rollout(fast, seq)
+    whole = rollout(_reference(_oracle()), seq)
+    outputs = rollout(_oracle(), seq)
     for key in whole.keys(True, True):
         torch.testing.assert_close(outputs[key], whole[key], rtol=1e-10, atol=1e-10, msg=str(key))
-    first = rollout(fast, seq[:, :5])
-    second = rollout(fast, seq[:, 5:], state=first[:, -1])
-    torch.testing.assert_close(torch.cat([first, second], 1)[keys.POSTERIOR_STATE], whole[keys.POSTERIOR_STATE])
 
 
 def test_scan_gradcheck_wrt_noise():
@@ -115,7 +114,7 @@ def test_scan_gradcheck_wrt_noise():
     assert torch.autograd.gradcheck(loss_of, (torch.tensor(-0.2, dtype=torch.float64, requires_grad=True),))
 
 
-@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+@pytest.mark.parametrize("make", [_kf, _imm, _oracle], ids=["KF", "IMM", "oracle"])
 def test_dense_path_continues_from_carried_state(make):
     seq = random_sequence(batch=4, steps=12, n_points=2, dtype=torch.float64, seed=5)
     fast, reference = make(), _reference(make())
@@ -191,16 +190,15 @@ def test_inference_defers_a_non_factorable_float32_posterior_to_the_step_repair(
     # but a float32 posterior that is not positive definite goes to the step path, which
     # repairs such tracks in float64.
     seq = random_sequence(batch=3, steps=6, n_points=2, seed=9)
-    oracle, reference = OracleFilter(), OracleFilter()
-    real = oracle._differentiable_sequence
+    oracle, reference = OracleFilter(), _reference(OracleFilter())
+    real = oracle.differentiable_sequence
 
     def broken(*args):
         out = real(*args)
         out[keys.POSTERIOR_COVARIANCE] = -out[keys.POSTERIOR_COVARIANCE]
         return out
 
-    oracle._differentiable_sequence = broken
-    reference._differentiable_sequence = lambda *args: None
+    oracle.differentiable_sequence = broken
     out, expected = rollout(oracle, seq), rollout(reference, seq)
     assert torch.equal(out[keys.POSTERIOR_COVARIANCE], expected[keys.POSTERIOR_COVARIANCE])
 
