@@ -10,12 +10,12 @@ Prints a table and writes JSON (default benchmarks/results/datamodule.json).
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 from torch.utils.data import DataLoader
 
 from datamodules.clusters import ClusterWindows, _already_batched, read_manifest
@@ -82,12 +82,8 @@ def main() -> None:
         rows.append({"workers": workers, "first_pass_windows_per_s": first, "windows_per_s": rate,
                      "ratio_vs_training": rate / consumed})
         print(f"{workers:7d} {first:11,.0f} {rate:10,.0f} {rate / consumed:11.1f}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"dataset": root, "window": window, "batch_size": args.batch_size,
-                               "training_windows_per_s": consumed, "loader": rows}, indent=2))
-    tmp.replace(args.json)
-    print(f"wrote {args.json}")
+    write_json(args.json, {"dataset": root, "window": window, "batch_size": args.batch_size,
+                           "training_windows_per_s": consumed, "loader": rows})
 
 
 if __name__ == "__main__":

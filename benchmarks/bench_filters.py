@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import torch
+from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 
 STEPS = 100
 N_POINTS = 1  # one 4-D point per step, the peers' setting (docs/design.md "Speed")
@@ -222,13 +223,8 @@ def main() -> None:
             rate = hit[0]["track_steps_per_s"]
             targets.append({"filter": name, "target": target, "reached": rate, "met": rate >= target})
             print(f"target {name} float32 N=100k: {rate:,.0f} track-steps/s against {target:,.0f}: {'met' if rate >= target else 'NOT met'}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"torch": torch.__version__, "threads": torch.get_num_threads(), "steps": STEPS, "results": results,
-               "targets": targets}
-    tmp = args.json.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(args.json)
-    print(f"wrote {args.json}")
+    write_json(args.json, {"torch": torch.__version__, "threads": torch.get_num_threads(), "steps": STEPS,
+                           "results": results, "targets": targets})
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ import platform
 import time
 
 import torch
+from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 
 from estimators import KalmanNet, keys, native
 from estimators.losses import distance_weighted_position_mse
@@ -254,8 +255,7 @@ def main(argv=None) -> dict:
         pct = 100 * r["gflops"] / peak["matmul_2048_gflops"]
         print(f"{r['mode']:12s} {r['batch']:6d} {r['points']:2d} {r['sequences_per_s']:6.0f}  {ref or 0:9.0f}  {ratio}  {same_txt}  {r['gflops']:6.1f}  {pct:4.0f}%")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+        write_json(args.json, result)
     return result
 
 

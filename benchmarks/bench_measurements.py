@@ -18,7 +18,6 @@ Prints a table and writes JSON (default benchmarks/results/measurements.json).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bench_filters import scan_by_scan  # the pipeline's loop, the same as the KF/IMM benchmark's
+from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 
 STEPS = 100
 
@@ -147,11 +147,7 @@ def main() -> None:
                 results["rows"].append(row)
                 print(f"{kind:5} {row['dtype']:8} {n:>7} {rates['scan_by_scan']:>14,.0f} {rates['rollout']:>12,.0f} "
                       f"{ratio:>10.0f}x")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(args.json)
-    print(f"wrote {args.json}")
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 
 from datamodules.clusters import RadarClusterDataModule
 from datamodules.convert import convert_dataset
@@ -128,7 +129,7 @@ def main() -> None:
               "threads": args.threads, "machine": platform.machine(), "torch": torch.__version__, "rows": rows}
     print(json.dumps(result, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":
