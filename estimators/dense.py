@@ -21,7 +21,8 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import keys
+from estimators import keys, native_recursion
+from estimators.native import all_known
 from estimators.linalg import Unfactorable, fused_measurement
 from estimators.kalman import initial_estimate
 
@@ -62,10 +63,12 @@ def update(x: Tensor, P: Tensor, z: Tensor, R: Tensor, valid: Tensor | None = No
             torch.where(valid, log_likelihood, 0.0), failed)
 
 
-def combine(weights: Tensor, means: Tensor, covariances: Tensor) -> tuple[Tensor, Tensor]:
+def combine(weights: Tensor, means: Tensor, covariances: Tensor | None) -> tuple[Tensor, Tensor | None]:
     """Moment matching over the model axis: ``weights [N, r]``, ``means [N, r, d]``, ``covariances
-    [N, r, d, d]`` -> ``[N, d]``, ``[N, d, d]``."""
+    [N, r, d, d]`` -> ``[N, d]``, ``[N, d, d]`` (None without ``covariances``: the mean alone)."""
     mean = (weights.unsqueeze(-1) * means).sum(-2)
+    if covariances is None:
+        return mean, None
     spread = means - mean.unsqueeze(-2)
     cov = (weights[..., None, None] * (covariances + spread.unsqueeze(-1) * spread.unsqueeze(-2))).sum(-3)
     return mean, 0.5 * (cov + cov.mT)
@@ -119,15 +122,15 @@ OUT_KEYS = (*keys.COMMON_OUTPUT_KEYS, keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PRO
 
 def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z: Tensor, R: Tensor, mask: Tensor,
             dt: Tensor, is_init: Tensor, initial_acceleration_variance: float, carry: dict | None = None,
-            wanted=None) -> dict[str, Tensor]:
+            wanted=None, native: bool = False) -> dict[str, Tensor]:
     """The IMM over whole sequences.
 
-    The recursion updates each step once, with the step's points fused into one measurement
-    (:func:`~estimators.linalg.fused_measurement`): per model the same posterior as the
-    reference's sequential updates, and a likelihood that differs from theirs by a factor the
-    same for every model, so the same mode probabilities. The mixtures and, where wanted, each
-    point's innovation (the sequential updates from each step's prior) follow for all steps at
-    once after the recursion.
+    The recursion (:func:`recursion`) updates each step once, with the step's points fused
+    into one measurement (:func:`~estimators.linalg.fused_measurement`): per model the same
+    posterior as the reference's sequential updates, and a likelihood that differs from theirs
+    by a factor the same for every model, so the same mode probabilities. The mixtures and,
+    where wanted, each point's innovation (the sequential updates from each step's prior)
+    follow for all steps at once after the recursion.
 
     Args:
         models: the motion models.
@@ -135,6 +138,8 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
         initial_probabilities: ``[r]`` mode probabilities at a track's start.
         carry: the previous step's ``IMM_*`` state keys, ``[N, ...]``, or None.
         wanted: the outputs to return (default all).
+        native: run the recursion on its operator (:mod:`estimators.native_recursion`, float64
+            on the CPU) instead of in torch.
 
     Returns:
         The wanted outputs stacked over time, ``[N, T, ...]``, keyed like the reference step's.
@@ -145,22 +150,93 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
     """
     wanted = set(OUT_KEYS if wanted is None else wanted)
     dtype = z.dtype
-    n, steps, r = z.shape[0], z.shape[1], len(models)
+    carried = None if not carry else tuple(carry[k] for k in (keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE))
+    stacked, updates, z, R = _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask, dt, is_init,
+                                            initial_acceleration_variance, carried, native)
+    result = {keys.INNOVATION_MASK: updates, keys.IMM_PRIOR_PROBABILITIES: stacked["c_bar"],
+              keys.IMM_PROBABILITIES: stacked["probs"], keys.IMM_STATE: stacked["states"], keys.IMM_COVARIANCE: stacked["covs"]}
+    if wanted & {keys.PRIOR_STATE, keys.PRIOR_COVARIANCE}:  # the mixtures, all steps at once
+        result[keys.PRIOR_STATE], result[keys.PRIOR_COVARIANCE] = combine(stacked["c_bar"], stacked["prior_states"],
+                                                                         stacked["prior_covs"])
+    covariance_wanted = bool(wanted & {keys.POSTERIOR_COVARIANCE, keys.POSTERIOR_COVARIANCE_KNOWN})
+    result[keys.POSTERIOR_STATE], result[keys.POSTERIOR_COVARIANCE] = combine(
+        stacked["probs"], stacked["states"], stacked["covs"] if covariance_wanted else None)  # a state loss needs no P
+    result[keys.POSTERIOR_COVARIANCE_KNOWN] = all_known((*result[keys.POSTERIOR_STATE].shape, 6), z.device)
+    if wanted & set(keys.INNOVATION_KEYS):
+        result.update(point_innovations(stacked["c_bar"], stacked["prior_states"], stacked["prior_covs"], z, R, updates))
+    return narrowed({k: v for k, v in result.items() if k in wanted and v is not None}, dtype)
+
+
+def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
+           carry: dict | None = None, wanted=None) -> dict[str, Tensor]:
+    """The Kalman filter with motion ``model`` over whole sequences on the recursion's operator
+    (an IMM of one mode, in float64): its differentiable path on the CPU (elsewhere
+    :func:`estimators.scan.run_kf`, which gives the same). Arguments as :func:`run_imm`'s,
+    ``carry`` the previous posterior."""
+    wanted = set(keys.COMMON_OUTPUT_KEYS if wanted is None else wanted)
+    dtype = z.dtype
+    carried = None
+    if carry:
+        state = carry[keys.POSTERIOR_STATE]
+        carried = (torch.ones_like(state[..., :1]), state[..., None, :], carry[keys.POSTERIOR_COVARIANCE][..., None, :, :])
+    one = torch.ones((1,), dtype=torch.float64, device=z.device)
+    stacked, updates, z, R = _run_recursion([model], one[:, None], one, z, R, mask, dt, is_init, initial_acceleration_variance,
+                                            carried, native=True)
+    out = {keys.PRIOR_STATE: stacked["prior_states"][:, :, 0], keys.PRIOR_COVARIANCE: stacked["prior_covs"][:, :, 0],
+           keys.POSTERIOR_STATE: stacked["states"][:, :, 0], keys.POSTERIOR_COVARIANCE: stacked["covs"][:, :, 0],
+           keys.INNOVATION_MASK: updates}
+    out[keys.POSTERIOR_COVARIANCE_KNOWN] = all_known(out[keys.POSTERIOR_COVARIANCE].shape, z.device)
+    if wanted & set(keys.INNOVATION_KEYS):
+        out.update(point_innovations(stacked["c_bar"], stacked["prior_states"], stacked["prior_covs"], z, R, updates))
+    return narrowed({k: v for k, v in out.items() if k in wanted}, dtype)
+
+
+def _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask, dt, is_init, initial_acceleration_variance,
+                   carry, native: bool):
+    """What :func:`recursion` (or its operator) needs, then it: the start estimates, the fused
+    measurements (in float64: see :func:`widened`), ``F`` and ``Q`` of every step and model.
+    Returns its stacked outputs, which points update, and ``z``, ``R`` in the outputs' dtype."""
+    dtype = torch.float64 if native else z.dtype
+    if native:
+        z, R, dt, carry = widened(z, R, dt, carry)
     init_state, init_cov, used = initial_estimate(z, R, mask, initial_acceleration_variance)
     updates = mask & ~(used & is_init[..., None])
-    fused_z, fused_R, any_point = fused_measurement(*widened(z, R), updates)  # in float64: see widened()
-    fused_z, fused_R = fused_z.to(dtype), fused_R.to(dtype)
-    # Which steps restart a track or miss a point anywhere in the batch (one host sync): the
-    # other steps skip the selections.
-    restarts, gaps = torch.stack([is_init.any(0), (~any_point).any(0)]).tolist()
+    fused_z, fused_R, any_point = fused_measurement(*widened(z, R), updates)
     safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
     transition = torch.stack([m.transition(safe_dt) for m in models], 2)  # [N, T, r, 6, 6], built once
     process_noise = torch.stack([m.process_noise(safe_dt) for m in models], 2)
-    transition_matrix = transition_matrix.to(dtype)
-    init_probs = initial_probabilities.to(dtype).expand(n, r)
+    inputs = (transition_matrix.to(dtype), initial_probabilities.to(dtype), fused_z.to(dtype), fused_R.to(dtype), any_point,
+              is_init, init_state, init_cov, transition, process_noise, carry)
+    if native and native_recursion.serves(transition):
+        return native_recursion.recursion(*inputs), updates, z, R
+    return recursion(*inputs), updates, z, R
+
+
+def recursion(transition_matrix: Tensor, initial_probabilities: Tensor, z: Tensor, R: Tensor, valid: Tensor, is_init: Tensor,
+              init_state: Tensor, init_cov: Tensor, transition: Tensor, process_noise: Tensor,
+              carry: tuple[Tensor, Tensor, Tensor] | None = None) -> dict[str, Tensor]:
+    """The IMM's recursion over whole sequences in torch (the reference of its operator,
+    :mod:`estimators.native_recursion`): per step, mixing, model-matched prediction, one update
+    with the fused measurement, the mode probabilities.
+
+    Args:
+        transition_matrix, initial_probabilities: ``[r, r]``, ``[r]``.
+        z, R, valid: the fused measurement ``[N, T, 4]``, ``[N, T, 4, 4]`` and where a step has one ``[N, T]``.
+        is_init: ``[N, T]``, where a track starts (from ``init_state [N, T, 6]``, ``init_cov [N, T, 6, 6]``).
+        transition, process_noise: ``F`` and ``Q`` ``[N, T, r, 6, 6]``.
+        carry: the mode probabilities, states and covariances to continue from (``[N, r, ...]``), or None.
+
+    Returns:
+        ``c_bar``, ``prior_states``, ``prior_covs``, ``probs``, ``states``, ``covs``, stacked ``[N, T, r, ...]``.
+    """
+    n, steps, r = z.shape[0], z.shape[1], transition.shape[2]
+    # Which steps restart a track or miss a point anywhere in the batch (one host sync): the
+    # other steps skip the selections.
+    restarts, gaps = torch.stack([is_init.any(0), (~valid).any(0)]).tolist()
+    init_probs = initial_probabilities.expand(n, r)
     if carry:
-        probs, states, covs = carry[keys.IMM_PROBABILITIES], carry[keys.IMM_STATE], carry[keys.IMM_COVARIANCE]
-    tiny = torch.finfo(dtype).tiny
+        probs, states, covs = carry
+    tiny = torch.finfo(z.dtype).tiny
     failures = []
     out = {k: [] for k in ("c_bar", "prior_states", "prior_covs", "probs", "states", "covs")}
     for t in range(steps):
@@ -177,27 +253,16 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
                 covs = torch.where(restart[:, None, None, None], start[1], covs)
         for key, value in (("c_bar", c_bar), ("prior_states", states), ("prior_covs", covs)):
             out[key].append(value)
-        valid = any_point[:, t, None].expand(n, r) if gaps[t] else None
-        states, covs, _, _, model_log_likelihood, failed = update(states, covs, fused_z[:, t, None], fused_R[:, t, None], valid)
+        step_valid = valid[:, t, None].expand(n, r) if gaps[t] else None
+        states, covs, _, _, model_log_likelihood, failed = update(states, covs, z[:, t, None], R[:, t, None], step_valid)
         failures.append(failed)
         log_weights = torch.log_softmax(c_bar.clamp_min(tiny).log() + model_log_likelihood, -1)
-        probs = log_weights.exp() if valid is None else torch.where(valid, log_weights.exp(), c_bar)
+        probs = log_weights.exp() if step_valid is None else torch.where(step_valid, log_weights.exp(), c_bar)
         for key, value in (("probs", probs), ("states", states), ("covs", covs)):
             out[key].append(value)
-    if bool(torch.stack(failures).any()):
+    if steps and bool(torch.stack(failures).any()):
         raise Unfactorable("innovation covariance not positive definite")
-    stacked = {k: torch.stack(v, 1) for k, v in out.items()}
-    result = {keys.INNOVATION_MASK: updates, keys.IMM_PRIOR_PROBABILITIES: stacked["c_bar"],
-              keys.IMM_PROBABILITIES: stacked["probs"], keys.IMM_STATE: stacked["states"], keys.IMM_COVARIANCE: stacked["covs"]}
-    if wanted & {keys.PRIOR_STATE, keys.PRIOR_COVARIANCE}:  # the mixtures, all steps at once
-        result[keys.PRIOR_STATE], result[keys.PRIOR_COVARIANCE] = combine(stacked["c_bar"], stacked["prior_states"],
-                                                                         stacked["prior_covs"])
-    result[keys.POSTERIOR_STATE], result[keys.POSTERIOR_COVARIANCE] = combine(stacked["probs"], stacked["states"],
-                                                                             stacked["covs"])
-    result[keys.POSTERIOR_COVARIANCE_KNOWN] = torch.ones_like(result[keys.POSTERIOR_COVARIANCE], dtype=torch.bool)
-    if wanted & set(keys.INNOVATION_KEYS):
-        result.update(point_innovations(stacked["c_bar"], stacked["prior_states"], stacked["prior_covs"], z, R, updates))
-    return {k: v for k, v in result.items() if k in wanted}
+    return {k: torch.stack(v, 1) for k, v in out.items()}
 
 
 def point_innovations(c_bar: Tensor, states: Tensor, covs: Tensor, z: Tensor, R: Tensor, updates: Tensor) -> dict[str, Tensor]:

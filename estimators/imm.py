@@ -190,8 +190,9 @@ class IMM(Estimator):
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         if backends.implementation(self) is not IMM or self.compile or not self.fast_paths_apply():
             return None
+        native = self.native and backends.kernel_accepts([z, R, dt, *carry.values()])  # the recursion's operator
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
-                             is_init, self.initial_acceleration_std**2, carry, wanted)
+                             is_init, self.initial_acceleration_std**2, carry, wanted, native)
 
     def step(self, z, R, mask, dt, is_init, state):
         if not self.fast_paths_apply():

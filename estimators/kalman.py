@@ -231,6 +231,8 @@ class KalmanFilter(Estimator):
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
             return None
+        if self.native and backends.kernel_accepts([z, R, dt, *carry.values()]):  # the IMM's recursion operator, one mode
+            return dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)
         return scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)
 
     def step(self, z, R, mask, dt, is_init, state):

@@ -87,6 +87,9 @@ class MotionModel(nn.Module):
 
     def process_noise(self, dt: Tensor) -> Tensor:
         """``Q(dt)``: ``[*B] -> [*B, 6, 6]``."""
+        if type(self).process_noise_entries is MotionModel.process_noise_entries:
+            # std² times the noise's shape: one differentiable product where the entries are nine
+            return self.noise_std.to(dt.dtype) ** 2 * linalg.pack(_discrete_noise(dt, 1.0), like=dt)
         return linalg.pack(self.process_noise_entries(dt), like=dt)
 
     def forward(self, dt: Tensor) -> tuple[Tensor, Tensor]:

@@ -14,6 +14,10 @@ reads it:
 * ``kalmanbench::filter_sequence``: the same over whole ``[T, N]`` sequences in one call, the
   outputs written straight into ``[T, N, ...]`` tensors (:func:`run_sequence`, what
   ``rollout`` runs when no gradient is needed);
+* ``kalmanbench::imm_recursion``, ``imm_recursion_backward``: the IMM's whole-sequence
+  recursion (a Kalman filter's as one mode) and its adjoint: the fast differentiable path of
+  both filters on the CPU (:mod:`estimators.native_recursion`, which registers its autograd
+  formula);
 * ``kalmanbench::kalmannet``, ``kalmannet_train``, ``kalmannet_backward``: KalmanNet's whole
   recurrence over a sequence, its implied covariances, and its training forward and backward
   (:mod:`estimators.native_kalmannet`, which registers the training operator's autograd
@@ -57,7 +61,7 @@ from torch import Tensor
 from estimators import keys
 
 KERNELS = Path(__file__).with_name("kernels")
-SOURCES = tuple(KERNELS / name for name in ("ops.cpp", "filters.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"))
+SOURCES = tuple(KERNELS / name for name in ("ops.cpp", "filters.cpp", "recursion.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"))
 HEADERS = tuple(KERNELS / name for name in ("kernels.h", "simd.h", "kalmannet.h"))
 FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math"]
 KINDS = {"ConstantVelocity": 0, "ConstantAcceleration": 1, "ConstantTurn": 2}
@@ -199,9 +203,10 @@ def _register_fakes() -> None:
         out = filter_outputs(z, kinds, transition, (z.shape[0],))
         return [t if not keep or k else t.narrow(0, 0, 0) for t, k in zip(out, keep or [True] * len(out))]
 
-    from estimators import native_kalmannet
+    from estimators import native_kalmannet, native_recursion
 
     native_kalmannet.register()
+    native_recursion.register()
 
 
 def model_kind(model) -> int | None:
@@ -249,7 +254,7 @@ def run_step(
     outputs = torch.ops.kalmanbench.filter_step(*inputs, *_state_and_tables(
         models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities))
     result = {name: t.reshape(*batch_shape, *t.shape[1:]) for name, t in zip(_output_names(transition is not None), outputs)}
-    return {**result, keys.POSTERIOR_COVARIANCE_KNOWN: _all_known(result[keys.POSTERIOR_COVARIANCE].shape)}
+    return {**result, keys.POSTERIOR_COVARIANCE_KNOWN: all_known(result[keys.POSTERIOR_COVARIANCE].shape)}
 
 
 def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, initial_acceleration_variance: float,
@@ -267,7 +272,7 @@ def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init
     outputs = torch.ops.kalmanbench.filter_sequence(*time_major, *_state_and_tables(
         models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities), keep)
     kept = {name: t.transpose(0, 1) for name, t, k in zip(names, outputs, keep) if k}
-    kept[keys.POSTERIOR_COVARIANCE_KNOWN] = _all_known((n, z.shape[1], 6, 6))
+    kept[keys.POSTERIOR_COVARIANCE_KNOWN] = all_known((n, z.shape[1], 6, 6))
     return kept
 
 
@@ -292,6 +297,6 @@ def _output_names(imm: bool) -> list:
     return names + ([keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE] if imm else [])
 
 
-def _all_known(shape) -> Tensor:
-    """A Kalman filter knows every entry of its covariance: one broadcast flag, no memory."""
-    return torch.ones((), dtype=torch.bool).expand(shape)
+def all_known(shape, device=None) -> Tensor:
+    """A Kalman filter or IMM knows every entry of its covariance: one broadcast flag, no memory."""
+    return torch.ones((), dtype=torch.bool, device=device).expand(shape)

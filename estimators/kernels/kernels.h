@@ -1,5 +1,5 @@
 // The kernels' boundary: the argument structs the operators in ops.cpp fill from checked
-// tensors, and the entry points of filters.cpp, kalmannet.cpp and kalmannet_backward.cpp.
+// tensors, and the entry points of filters.cpp, recursion.cpp, kalmannet.cpp and kalmannet_backward.cpp.
 // Nothing here includes torch, so the kernels compile with any C++17 compiler (and are
 // cross-compiled for aarch64 by the tests); only ops.cpp sees torch.
 #pragma once
@@ -38,6 +38,34 @@ void kb_kalman_step_float32(KbStep& a);
 void kb_kalman_step_float64(KbStep& a);
 void kb_imm_step_float32(KbStep& a);
 void kb_imm_step_float64(KbStep& a);
+
+// ---- The IMM's differentiable whole-sequence recursion (recursion.cpp) ----
+
+// float64, contiguous, tracks outermost, s = track * steps + t. Inputs: transition [r, r],
+// initial_probabilities [r], the fused measurement z [n, T, 4], R [n, T, 4, 4] and valid
+// [n, T] (the step has a point), is_init [n, T], a track's start init_state [n, T, 6] and
+// init_cov [n, T, 6, 6], F and Q [n, T, r, 6, 6], and (has_carry) the state carried in,
+// carry_prob [n, r], carry_state [n, r, 6], carry_cov [n, r, 6, 6]. Forward outputs: c_bar,
+// prob [n, T, r], prior_state, state [n, T, r, 6], prior_cov, cov [n, T, r, 6, 6];
+// failed_parts[part] counts the updates whose S did not factor. The backward reads the
+// inputs, the forward's outputs and their gradients (grad_*, null where zero) and writes the
+// inputs' gradients: grad_transition_parts [parts, r, r] and grad_initial_parts [parts, r]
+// (summed by the caller), grad_z, grad_R, grad_init_state, grad_init_cov and grad_Q (zeroed
+// by the caller: only the steps that reach them are written) and, with a carry, grad_carry_*.
+struct KbRecursion {
+  int64_t n, steps, n_models, has_carry, parts;
+  const double *transition, *initial_probabilities, *z, *R, *init_state, *init_cov, *F, *Q;
+  const uint8_t *valid, *is_init;
+  const double *carry_prob, *carry_state, *carry_cov;
+  double *c_bar, *prior_state, *prior_cov, *prob, *state, *cov;
+  int64_t* failed_parts;
+  const double *grad_c_bar, *grad_prior_state, *grad_prior_cov, *grad_prob, *grad_state, *grad_cov;
+  double *grad_transition_parts, *grad_initial_parts, *grad_z, *grad_R, *grad_init_state, *grad_init_cov, *grad_Q;
+  double *grad_carry_prob, *grad_carry_state, *grad_carry_cov;
+};
+
+void kb_imm_recursion(const KbRecursion& a);
+void kb_imm_recursion_backward(const KbRecursion& a);
 
 // ---- KalmanNet (kalmannet.cpp, kalmannet_backward.cpp) ----
 

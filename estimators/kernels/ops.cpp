@@ -7,6 +7,8 @@
 //
 //   kalmanbench::filter_step       one Kalman filter step (one model) or IMM step
 //   kalmanbench::filter_sequence   the same over [T, N] time-major sequences, in one call
+//   kalmanbench::imm_recursion     the IMM's (or a KF's: one mode) recursion over [N, T] sequences
+//   kalmanbench::imm_recursion_backward its adjoint: the gradients of every input but F
 //   kalmanbench::kalmannet         KalmanNet's recurrence over [N, T] sequences
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
@@ -20,6 +22,7 @@
 #include <ATen/ops/mm.h>
 #include <ATen/ops/ones.h>
 #include <ATen/ops/sum.h>
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -382,6 +385,120 @@ std::vector<Tensor> forward(const char* op, KbKalmanNet& a, const Sequence& s, c
   return out;
 }
 
+// ---- imm_recursion, imm_recursion_backward ----
+
+// The recursion's inputs, checked: shapes from z [n, T, 4] and the transition matrix [r, r].
+struct RecursionShape {
+  int64_t n, steps, r;
+  bool carry;
+};
+
+RecursionShape check_recursion(const char* op, KbRecursion& a, const Tensor& transition, const Tensor& initial_probabilities,
+                               const Tensor& z, const Tensor& R, const Tensor& valid, const Tensor& is_init,
+                               const Tensor& init_state, const Tensor& init_cov, const Tensor& F, const Tensor& Q,
+                               const std::optional<Tensor>& carry_prob, const std::optional<Tensor>& carry_state,
+                               const std::optional<Tensor>& carry_cov) {
+  TORCH_CHECK(z.dim() == 3, "kalmanbench::", op, ": z must be [N, T, 4], got ", shape_text(z.sizes()));
+  TORCH_CHECK(transition.dim() == 2, "kalmanbench::", op, ": transition must be [r, r], got ", shape_text(transition.sizes()));
+  const int64_t n = z.size(0), steps = z.size(1), r = transition.size(0);
+  TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::", op, ": 1 to ", kMaxModels, " models, got ", r);
+  const auto f64 = at::kDouble;
+  check(transition, op, "transition", f64, {r, r});
+  check(initial_probabilities, op, "initial_probabilities", f64, {r});
+  check(z, op, "z", f64, {n, steps, 4});
+  check(R, op, "R", f64, {n, steps, 4, 4});
+  check(valid, op, "valid", at::kBool, {n, steps});
+  check(is_init, op, "is_init", at::kBool, {n, steps});
+  check(init_state, op, "init_state", f64, {n, steps, 6});
+  check(init_cov, op, "init_cov", f64, {n, steps, 6, 6});
+  check(F, op, "F", f64, {n, steps, r, 6, 6});
+  check(Q, op, "Q", f64, {n, steps, r, 6, 6});
+  const bool carry = carry_prob.has_value();
+  TORCH_CHECK(carry == carry_state.has_value() && carry == carry_cov.has_value(), "kalmanbench::", op,
+              ": the carried state comes whole (carry_prob, carry_state, carry_cov) or not at all");
+  if (carry) {
+    check(*carry_prob, op, "carry_prob", f64, {n, r});
+    check(*carry_state, op, "carry_state", f64, {n, r, 6});
+    check(*carry_cov, op, "carry_cov", f64, {n, r, 6, 6});
+    a.carry_prob = carry_prob->data_ptr<double>(), a.carry_state = carry_state->data_ptr<double>();
+    a.carry_cov = carry_cov->data_ptr<double>();
+  }
+  a.n = n, a.steps = steps, a.n_models = r, a.has_carry = carry;
+  a.parts = std::max<int64_t>(1, std::min<int64_t>(n, 4 * at::get_num_threads()));
+  a.transition = transition.data_ptr<double>(), a.initial_probabilities = initial_probabilities.data_ptr<double>();
+  a.z = z.data_ptr<double>(), a.R = R.data_ptr<double>(), a.valid = bytes(valid), a.is_init = bytes(is_init);
+  a.init_state = init_state.data_ptr<double>(), a.init_cov = init_cov.data_ptr<double>();
+  a.F = F.data_ptr<double>(), a.Q = Q.data_ptr<double>();
+  return {n, steps, r, carry};
+}
+
+// c_bar [N, T, r], prior_state [N, T, r, 6], prior_cov [N, T, r, 6, 6], prob, state, cov (the
+// same), and how many updates did not factor (int64 scalar: the caller raises).
+std::vector<Tensor> imm_recursion(const Tensor& transition, const Tensor& initial_probabilities, const Tensor& z, const Tensor& R,
+                                  const Tensor& valid, const Tensor& is_init, const Tensor& init_state, const Tensor& init_cov,
+                                  const Tensor& F, const Tensor& Q, const std::optional<Tensor>& carry_prob,
+                                  const std::optional<Tensor>& carry_state, const std::optional<Tensor>& carry_cov) {
+  KbRecursion a{};
+  const auto [n, steps, r, carry] = check_recursion("imm_recursion", a, transition, initial_probabilities, z, R, valid, is_init,
+                                                    init_state, init_cov, F, Q, carry_prob, carry_state, carry_cov);
+  const auto options = z.options();
+  std::vector<Tensor> out = {at::empty({n, steps, r}, options), at::empty({n, steps, r, 6}, options),
+                             at::empty({n, steps, r, 6, 6}, options), at::empty({n, steps, r}, options),
+                             at::empty({n, steps, r, 6}, options), at::empty({n, steps, r, 6, 6}, options)};
+  Tensor failed = at::zeros({a.parts}, options.dtype(at::kLong));
+  a.c_bar = out[0].data_ptr<double>(), a.prior_state = out[1].data_ptr<double>(), a.prior_cov = out[2].data_ptr<double>();
+  a.prob = out[3].data_ptr<double>(), a.state = out[4].data_ptr<double>(), a.cov = out[5].data_ptr<double>();
+  a.failed_parts = failed.data_ptr<int64_t>();
+  if (n > 0 && steps > 0) kb_imm_recursion(a);
+  out.push_back(failed.sum());
+  return out;
+}
+
+// The gradients of transition, initial_probabilities, z, R, init_state, init_cov, Q and (with a
+// carry) carry_prob, carry_state, carry_cov, from the forward's inputs, outputs and their
+// gradients (None where zero). F gets none (the caller checks that it needs none).
+std::vector<Tensor> imm_recursion_backward(
+    const Tensor& transition, const Tensor& initial_probabilities, const Tensor& z, const Tensor& R, const Tensor& valid,
+    const Tensor& is_init, const Tensor& init_state, const Tensor& init_cov, const Tensor& F, const Tensor& Q,
+    const std::optional<Tensor>& carry_prob, const std::optional<Tensor>& carry_state, const std::optional<Tensor>& carry_cov,
+    at::TensorList outputs, const c10::List<std::optional<Tensor>>& grads) {
+  constexpr const char* op = "imm_recursion_backward";
+  KbRecursion a{};
+  const auto [n, steps, r, carry] = check_recursion(op, a, transition, initial_probabilities, z, R, valid, is_init, init_state,
+                                                    init_cov, F, Q, carry_prob, carry_state, carry_cov);
+  TORCH_CHECK(outputs.size() == 6 && grads.size() == 6, "kalmanbench::", op, ": 6 forward outputs and 6 gradients expected, got ",
+              outputs.size(), " and ", grads.size());
+  const char* names[6] = {"c_bar", "prior_state", "prior_cov", "prob", "state", "cov"};
+  const Shape shapes[6] = {{n, steps, r}, {n, steps, r, 6}, {n, steps, r, 6, 6}, {n, steps, r}, {n, steps, r, 6}, {n, steps, r, 6, 6}};
+  const double* forward[6];
+  const double* grad[6];
+  std::vector<Tensor> keep(6);
+  for (int k = 0; k < 6; ++k) {
+    forward[k] = check(outputs[k], op, names[k], at::kDouble, shapes[k]).data_ptr<double>();
+    const std::optional<Tensor> g = grads.get(k);
+    grad[k] = nullptr;
+    if (g.has_value()) keep[k] = check(*g, op, (std::string("grad_") + names[k]).c_str(), at::kDouble, shapes[k]), grad[k] = keep[k].data_ptr<double>();
+  }
+  a.c_bar = const_cast<double*>(forward[0]), a.prior_state = const_cast<double*>(forward[1]);
+  a.prior_cov = const_cast<double*>(forward[2]), a.prob = const_cast<double*>(forward[3]);
+  a.state = const_cast<double*>(forward[4]), a.cov = const_cast<double*>(forward[5]);  // read only
+  a.grad_c_bar = grad[0], a.grad_prior_state = grad[1], a.grad_prior_cov = grad[2], a.grad_prob = grad[3];
+  a.grad_state = grad[4], a.grad_cov = grad[5];
+  const auto options = z.options();
+  Tensor transition_parts = at::zeros({a.parts, r, r}, options), initial_parts = at::zeros({a.parts, r}, options);
+  std::vector<Tensor> out = {Tensor(), Tensor(), at::zeros({n, steps, 4}, options), at::zeros({n, steps, 4, 4}, options),
+                             at::zeros({n, steps, 6}, options), at::zeros({n, steps, 6, 6}, options),
+                             at::zeros({n, steps, r, 6, 6}, options)};
+  if (carry) out.insert(out.end(), {at::zeros({n, r}, options), at::zeros({n, r, 6}, options), at::zeros({n, r, 6, 6}, options)});
+  a.grad_transition_parts = transition_parts.data_ptr<double>(), a.grad_initial_parts = initial_parts.data_ptr<double>();
+  a.grad_z = out[2].data_ptr<double>(), a.grad_R = out[3].data_ptr<double>(), a.grad_init_state = out[4].data_ptr<double>();
+  a.grad_init_cov = out[5].data_ptr<double>(), a.grad_Q = out[6].data_ptr<double>();
+  if (carry) a.grad_carry_prob = out[7].data_ptr<double>(), a.grad_carry_state = out[8].data_ptr<double>(), a.grad_carry_cov = out[9].data_ptr<double>();
+  if (n > 0 && steps > 0) kb_imm_recursion_backward(a);
+  out[0] = transition_parts.sum(0), out[1] = initial_parts.sum(0);
+  return out;
+}
+
 std::vector<Tensor> kalmannet(at::TensorList weights, const Tensor& initial_q, const Tensor& initial_sigma, const Tensor& initial_s,
                               const std::optional<Tensor>& state_scale, const Tensor& z, const Tensor& updates,
                               const Tensor& transition, const Tensor& is_init, const Tensor& init_state, at::TensorList state,
@@ -531,6 +648,14 @@ TORCH_LIBRARY(kalmanbench, m) {
       "kalmannet_backward(Tensor[] weights, Tensor? state_scale, Tensor z, Tensor updates, Tensor transition, "
       "Tensor is_init, bool has_state, Tensor gain, Tensor residual, Tensor tape, Tensor? grad_prior, "
       "Tensor? grad_gain, Tensor? grad_residual, Tensor?[] grad_state) -> Tensor[]");
+  m.def(
+      "imm_recursion(Tensor transition, Tensor initial_probabilities, Tensor z, Tensor R, Tensor valid, Tensor is_init, "
+      "Tensor init_state, Tensor init_cov, Tensor F, Tensor Q, Tensor? carry_prob, Tensor? carry_state, Tensor? carry_cov) "
+      "-> Tensor[]");
+  m.def(
+      "imm_recursion_backward(Tensor transition, Tensor initial_probabilities, Tensor z, Tensor R, Tensor valid, "
+      "Tensor is_init, Tensor init_state, Tensor init_cov, Tensor F, Tensor Q, Tensor? carry_prob, Tensor? carry_state, "
+      "Tensor? carry_cov, Tensor[] outputs, Tensor?[] grads) -> Tensor[]");
   m.def("release_training_memory() -> ()", &release_training_memory);
   m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);
   m.def("parallel_threads(int parts) -> int", &parallel_threads);
@@ -539,6 +664,8 @@ TORCH_LIBRARY(kalmanbench, m) {
 TORCH_LIBRARY_IMPL(kalmanbench, CPU, m) {
   m.impl("filter_step", &filter_step);
   m.impl("filter_sequence", &filter_sequence);
+  m.impl("imm_recursion", &imm_recursion);
+  m.impl("imm_recursion_backward", &imm_recursion_backward);
   m.impl("kalmannet", &kalmannet);
   m.impl("kalmannet_train", &kalmannet_train);
   m.impl("kalmannet_backward", &kalmannet_backward);

@@ -1,5 +1,6 @@
-"""The fast differentiable paths (the IMM's dense recursion, the Kalman filter's parallel scan)
-equal the reference step on every output and gradient."""
+"""The fast differentiable paths equal the reference step on every output and gradient: on the
+CPU the recursion operator (:mod:`estimators.native_recursion`, the KF as one mode), elsewhere
+(and with ``native=False``) the IMM's torch recursion and the Kalman filter's parallel scan."""
 
 from __future__ import annotations
 
@@ -12,14 +13,19 @@ from estimators.linalg import Unfactorable
 from estimators.testing import random_sequence
 
 
-def _imm() -> IMM:
+def _imm(native: bool = True) -> IMM:
     models = [ConstantVelocity(0.5, learnable=True), ConstantAcceleration(0.7, learnable=True),
               ConstantTurn(0.35, 0.4, learnable=True)]
-    return IMM(models=models, learnable_transition=True).double()
+    return IMM(models=models, learnable_transition=True, native=native).double()
 
 
-def _kf() -> KalmanFilter:
-    return KalmanFilter(ConstantAcceleration(0.6, learnable=True), initial_acceleration_std=2.0).double()
+def _kf(native: bool = True) -> KalmanFilter:
+    return KalmanFilter(ConstantAcceleration(0.6, learnable=True), initial_acceleration_std=2.0, native=native).double()
+
+
+# Each fast path: the operator (where built) and the torch ones (CUDA, no compiler, native=False).
+FAST_PATHS = [pytest.param(_kf, id="KF-operator"), pytest.param(lambda: _kf(native=False), id="KF-scan"),
+              pytest.param(_imm, id="IMM-operator"), pytest.param(lambda: _imm(native=False), id="IMM-torch")]
 
 
 def _reference(estimator):
@@ -33,7 +39,7 @@ def _loss(out):
             + out[keys.PRIOR_COVARIANCE].diagonal(dim1=-2, dim2=-1).log().sum())
 
 
-@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+@pytest.mark.parametrize("make", FAST_PATHS)
 def test_dense_path_equals_the_reference_step(make):
     # 2-D batch, three points with masked ones, missed steps and mid-sequence resets.
     seq = random_sequence(batch=6, steps=14, n_points=3, dtype=torch.float64, seed=3).reshape(2, 3, 14)
@@ -51,7 +57,7 @@ def test_dense_path_equals_the_reference_step(make):
         torch.testing.assert_close(fast_grad, reference_grad, rtol=1e-8, atol=1e-10)
 
 
-@pytest.mark.parametrize("make", [_kf, _imm], ids=["KF", "IMM"])
+@pytest.mark.parametrize("make", FAST_PATHS)
 @pytest.mark.parametrize("steps", [1, 2, 3, 8, 13])
 def test_fast_path_with_only_the_posterior_state_wanted(make, steps):
     # What a state loss asks for: the IMM fuses each step's points, the KF skips the priors and
@@ -77,7 +83,7 @@ def test_fast_path_with_only_the_posterior_state_wanted(make, steps):
 def test_scan_equals_the_sequential_filter_in_float32():
     # Training runs in float32: the scan's reassociated products stay close to the recursion.
     seq = random_sequence(batch=16, steps=100, n_points=4, dtype=torch.float32, seed=21)
-    fast, reference = _kf().float(), _reference(_kf().float())
+    fast, reference = _kf(native=False).float(), _reference(_kf().float())
     outputs = [rollout(model, seq) for model in (fast, reference)]
     for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD):
         torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-3, atol=1e-3, msg=str(key))
@@ -114,7 +120,7 @@ def test_scan_gradcheck_wrt_noise():
     assert torch.autograd.gradcheck(loss_of, (torch.tensor(-0.2, dtype=torch.float64, requires_grad=True),))
 
 
-@pytest.mark.parametrize("make", [_kf, _imm, _oracle], ids=["KF", "IMM", "oracle"])
+@pytest.mark.parametrize("make", [*FAST_PATHS, pytest.param(_oracle, id="oracle")])
 def test_dense_path_continues_from_carried_state(make):
     seq = random_sequence(batch=4, steps=12, n_points=2, dtype=torch.float64, seed=5)
     fast, reference = make(), _reference(make())
@@ -149,27 +155,27 @@ def test_training_takes_the_dense_path_and_an_unfactorable_batch_falls_back(monk
     calls = []
     real_update = dense.update
     monkeypatch.setattr(dense, "update", lambda *a: calls.append(1) or real_update(*a))
-    rollout(_imm(), seq)
-    assert calls  # gradients wanted: the dense path ran
+    rollout(_imm(native=False), seq)
+    assert calls  # gradients wanted: the torch recursion ran
     calls.clear()
     with torch.no_grad():
-        rollout(_imm(), seq)
-    assert not calls  # no gradient: the step path (native kernel where built)
+        rollout(_imm(native=False), seq)
+    assert not calls  # no gradient: the step path
 
     def unfactorable(*args):
         raise dense.Unfactorable("test")
 
     monkeypatch.setattr(dense, "update", unfactorable)
-    out = rollout(_imm(), seq)  # redone on the reference path
+    out = rollout(_imm(native=False), seq)  # redone on the reference path
     torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_imm()), seq)[keys.POSTERIOR_STATE])
 
 
-def test_kf_training_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch):
+def test_kf_training_without_the_operator_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch):
     seq = random_sequence(batch=3, steps=6, n_points=2, dtype=torch.float64, seed=9)
     calls = []
     real_scan = scan.prefix_scan
     monkeypatch.setattr(scan, "prefix_scan", lambda items: calls.append(1) or real_scan(items))
-    rollout(_kf(), seq)
+    rollout(_kf(native=False), seq)
     assert calls
     real_inverse = torch.linalg.inv_ex
 
@@ -180,7 +186,7 @@ def test_kf_training_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch)
     monkeypatch.setattr(torch.linalg, "inv_ex", failing_inverse)
     with pytest.raises(Unfactorable):
         scan.run_kf(_kf().motion, *_kf()._flat_sequence(seq, None)[0], 4.0)
-    out = rollout(_kf(), seq)  # redone on the reference path
+    out = rollout(_kf(native=False), seq)  # redone on the reference path
     torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_kf()), seq)[keys.POSTERIOR_STATE])
 
 
@@ -220,7 +226,8 @@ def test_fast_paths_in_float32_with_a_nearly_singular_velocity_covariance():
     for key in single.keys(True, True):
         if single.get(key).is_floating_point():
             single.set(key, single.get(key).float())
-    for make in (lambda: KalmanFilter(ConstantAcceleration(0.5, learnable=True)), lambda: _imm().float()):
+    for make in (lambda: KalmanFilter(ConstantAcceleration(0.5, learnable=True)), lambda: _imm().float(),
+                 lambda: KalmanFilter(ConstantAcceleration(0.5, learnable=True), native=False), lambda: _imm(native=False).float()):
         exact = _reference(make().double())
         with torch.no_grad():
             expected = rollout(exact, seq, out_keys=[keys.POSTERIOR_STATE])[keys.POSTERIOR_STATE]

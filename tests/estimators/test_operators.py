@@ -178,7 +178,7 @@ CROSS = shutil.which("aarch64-linux-gnu-g++")
 
 
 @pytest.mark.skipif(CROSS is None, reason="no aarch64 cross compiler (apt-get install g++-aarch64-linux-gnu)")
-@pytest.mark.parametrize("source", ["filters.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"])
+@pytest.mark.parametrize("source", ["filters.cpp", "recursion.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"])
 def test_kernels_cross_compile_for_aarch64(source, tmp_path):
     """The SIMD code is portable: it compiles for aarch64 (NEON) with the flags native.py would
     use there. ops.cpp holds no SIMD code (only torch's API and the checks)."""
