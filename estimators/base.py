@@ -284,6 +284,18 @@ class Estimator(TensorDictModuleBase):
             return t.double() if t.is_floating_point() else t
 
         redo = self.step(*(widen(t) for t in inputs), {k: widen(v) for k, v in state.items()})
+        if torch.is_grad_enabled() and any(v.requires_grad for v in outputs.values()):
+            # A bad track's float32 values may be inf or NaN: backward would multiply them by the
+            # zero gradient the repair leaves there (0 * inf = NaN in every parameter's gradient).
+            # So the outputs are built from the good tracks' own step, the float32 step of all left out.
+            good = ~bad
+            outputs = self.step(*(t[good] for t in inputs), {k: v[good] for k, v in state.items()})
+            rebuilt = {}
+            for key, value in outputs.items():
+                whole = value.new_empty((*batch, *value.shape[1:]))
+                whole[good], whole[bad] = value, redo[key].to(value.dtype)
+                rebuilt[key] = whole
+            return rebuilt
         repaired = {}
         for key, value in outputs.items():
             value = value.clone()

@@ -4,8 +4,11 @@ CPU the recursion operator (:mod:`estimators.native_recursion`, the KF as one mo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
+from tensordict import TensorDict
 
 from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, dense, keys,
                         rollout, scan)
@@ -233,3 +236,25 @@ def test_fast_paths_in_float32_with_a_nearly_singular_velocity_covariance():
             expected = rollout(exact, seq, out_keys=[keys.POSTERIOR_STATE])[keys.POSTERIOR_STATE]
         fast = rollout(make().float(), single, out_keys=[keys.POSTERIOR_STATE])[keys.POSTERIOR_STATE]  # gradients on
         assert (fast.double() - expected).abs().max() < 0.05
+
+
+def test_a_float32_track_repaired_in_float64_leaves_the_gradients_finite():
+    # Recorded from the default corpus: the second track's float32 step goes non-finite at its
+    # second step, and the float64 repair mends the outputs. Backward used to multiply those
+    # non-finite values by the zero gradient the repair leaves there (0 * inf = NaN) and every
+    # parameter's gradient was NaN: every training batch of the reference step was skipped.
+    stored = torch.load(Path(__file__).parent / "data" / "imm_float32_nonfinite_window.pt")
+    window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[2, 4])
+    with torch.no_grad():
+        unrepaired = rollout(_reference(IMM(native=False, float64_fallback=False)), window)
+    assert not torch.isfinite(unrepaired[keys.IMM_COVARIANCE][1]).all()  # the case is real
+    gradients = []
+    for dtype in (torch.float32, torch.float64):
+        imm = _reference(_imm().to(dtype))
+        cast = window.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+        out = rollout(imm, cast, out_keys=[keys.POSTERIOR_STATE])
+        gradients.append(torch.autograd.grad(out[keys.POSTERIOR_STATE][..., :2].square().sum(),
+                                             [p for p in imm.parameters() if p.requires_grad]))
+    for single, double in zip(*gradients):
+        assert torch.isfinite(single).all()
+        torch.testing.assert_close(single.double(), double, rtol=1e-3, atol=1e-3)
