@@ -184,7 +184,7 @@ def _register_fakes() -> None:
     """Output shapes of every operator, for torch.compile, torch.export and opcheck."""
 
     def filter_outputs(z, kinds, transition, time: tuple) -> list[Tensor]:
-        n, points, r = z.shape[len(time)], z.shape[len(time) + 1], len(kinds)
+        n, points, r = z.shape[0], z.shape[len(time) + 1], len(kinds)
         new = lambda *shape, dtype=z.dtype: z.new_empty((*time, *shape), dtype=dtype)
         out = [new(n, 6), new(n, 6, 6), new(n, 6), new(n, 6, 6), new(n, points, 4), new(n, points, 4, 4), new(n, points),
                new(n, points, dtype=torch.bool)]
@@ -200,7 +200,7 @@ def _register_fakes() -> None:
     @torch.library.register_fake("kalmanbench::filter_sequence")
     def _(z, R, mask, dt, is_init, probabilities, state, covariance, kinds, turn_rates, noise_variances, transition,
           initial_probabilities, initial_acceleration_variance, fallback, keep=()):
-        out = filter_outputs(z, kinds, transition, (z.shape[0],))
+        out = filter_outputs(z, kinds, transition, (z.shape[1],))
         return [t if not keep or k else t.narrow(0, 0, 0) for t, k in zip(out, keep or [True] * len(out))]
 
     from estimators import native_kalmannet, native_recursion
@@ -268,8 +268,8 @@ def run_sequence(models, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init
     names = _output_names(imm)
     wanted = set(names if wanted is None else wanted)
     keep = [name in wanted for name in names]
-    time_major = [t.transpose(0, 1).contiguous() for t in (z, R, mask, dt, is_init)]
-    outputs = torch.ops.kalmanbench.filter_sequence(*time_major, *_state_and_tables(
+    inputs = [t.contiguous() for t in (z, R, mask, dt, is_init)]  # [N, T, ...]: the operator copies tiles of them
+    outputs = torch.ops.kalmanbench.filter_sequence(*inputs, *_state_and_tables(
         models, n, initial_acceleration_variance, fallback, previous, transition, initial_probabilities), keep)
     kept = {name: t.transpose(0, 1) for name, t, k in zip(names, outputs, keep) if k}
     kept[keys.POSTERIOR_COVARIANCE_KNOWN] = all_known((n, z.shape[1], 6, 6))

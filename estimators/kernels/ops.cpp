@@ -27,6 +27,7 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <cstring>
 #include <functional>
 #include <mutex>
 #include <numeric>
@@ -81,10 +82,11 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
 
 // ---- filter_step, filter_sequence ----
 
-// One KF or IMM step over every track, or (`sequence`) a whole one, T >= 0 steps: then the inputs and
-// outputs are time-major, [T, N, ...], so that step t's slice of each is contiguous and the
-// step kernel runs on it unchanged, its state read from step t - 1's outputs. `keep` (a
-// sequence's, one flag per output, empty for all) says which outputs are returned.
+// One KF or IMM step over every track, or (`sequence`) a whole one, T >= 0 steps: then the inputs
+// are [N, T, ...] and the outputs time-major, [T, N, ...], so that step t's slice of each is
+// contiguous and the step kernel runs on it unchanged, its state read from step t - 1's
+// outputs. `keep` (a sequence's, one flag per output, empty for all) says which outputs are
+// returned.
 std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool>& keep, const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt,
                            const Tensor& is_init, const std::optional<Tensor>& probabilities, const std::optional<Tensor>& state,
                            const std::optional<Tensor>& covariance, c10::IntArrayRef kinds, c10::ArrayRef<double> turn_rates,
@@ -93,22 +95,22 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
                            bool fallback) {
   const int64_t lead = sequence ? 1 : 0;
   const auto dtype = float_dtype(z, op, "z");
-  TORCH_CHECK(z.dim() == 3 + lead, "kalmanbench::", op, ": z must be ", sequence ? "[T, N, P, 4]" : "[N, P, 4]", ", got ",
+  TORCH_CHECK(z.dim() == 3 + lead, "kalmanbench::", op, ": z must be ", sequence ? "[N, T, P, 4]" : "[N, P, 4]", ", got ",
               shape_text(z.sizes()));
-  const int64_t steps = sequence ? z.size(0) : 1;
-  const int64_t n = z.size(lead), points = z.size(lead + 1), r = int64_t(kinds.size());
+  const int64_t steps = sequence ? z.size(1) : 1;
+  const int64_t n = z.size(0), points = z.size(lead + 1), r = int64_t(kinds.size());
   const bool imm = transition.has_value();
   TORCH_CHECK(r >= 1 && r <= kMaxModels, "kalmanbench::", op, ": 1 to ", kMaxModels, " models, got ", r);
   TORCH_CHECK(imm || r == 1, "kalmanbench::", op, ": a Kalman filter (no transition) takes one model, got ", r);
   TORCH_CHECK(int64_t(turn_rates.size()) == r, "kalmanbench::", op, ": ", r, " turn_rates expected, got ", turn_rates.size());
   TORCH_CHECK(imm == initial_probabilities.has_value(), "kalmanbench::", op, ": transition and initial_probabilities go together");
-  const Shape time = sequence ? Shape{steps} : Shape{};
   auto with = [](Shape shape, std::initializer_list<int64_t> tail) { shape.insert(shape.end(), tail); return shape; };
-  check(z, op, "z", dtype, with(time, {n, points, 4}));
-  check(R, op, "R", dtype, with(time, {n, points, 4, 4}));
-  check(mask, op, "mask", at::kBool, with(time, {n, points}));
-  check(dt, op, "dt", dtype, with(time, {n}));
-  check(is_init, op, "is_init", at::kBool, with(time, {n}));
+  const Shape tracks = sequence ? Shape{n, steps} : Shape{n};  // the inputs' leading dims
+  check(z, op, "z", dtype, with(tracks, {points, 4}));
+  check(R, op, "R", dtype, with(tracks, {points, 4, 4}));
+  check(mask, op, "mask", at::kBool, with(tracks, {points}));
+  check(dt, op, "dt", dtype, tracks);
+  check(is_init, op, "is_init", at::kBool, tracks);
   check(noise_variances, op, "noise_variances", at::kDouble, {r});
   const bool has_state = state.has_value();
   TORCH_CHECK(has_state == covariance.has_value() && (!imm || has_state == probabilities.has_value()),
@@ -171,32 +173,75 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
     return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(slot * count) * size);
   };
   const bool single = dtype == at::kFloat;
-  for (int64_t t = 0; t < steps; ++t) {
-    KbStep a{};
-    a.n = n, a.points = points, a.has_state = has_state || t > 0, a.fallback = fallback, a.n_models = r;
-    a.threads = at::get_num_threads();
-    a.initial_acceleration_variance = initial_acceleration_variance;
-    a.models = models.data();
-    a.transition = imm ? transition->data_ptr<double>() : nullptr;
-    a.initial_probabilities = imm ? initial_probabilities->data_ptr<double>() : nullptr;
-    a.z = at_step(z, t, n * points * 4, item), a.R = at_step(R, t, n * points * 16, item), a.dt = at_step(dt, t, n, item);
-    a.mask = static_cast<const uint8_t*>(at_step(mask, t, n * points, 1));
-    a.is_init = static_cast<const uint8_t*>(at_step(is_init, t, n, 1));
-    if (t == 0) {
-      a.prob_in = pointer(probabilities), a.state_in = pointer(state), a.cov_in = pointer(covariance);
-    } else {  // the previous step's outputs
-      a.state_in = at_step(out[state_out], t - 1, per_step[state_out], item);
-      a.cov_in = at_step(out[cov_out], t - 1, per_step[cov_out], item);
-      if (imm) a.prob_in = at_step(out[kProb], t - 1, per_step[kProb], item);
+  // A sequence runs tile by tile (kSequenceTile tracks, tiles across threads): a tile's inputs,
+  // contiguous in the [N, T, ...] inputs, are copied time-major into a small buffer that stays
+  // in cache, and its T steps run one after another, each writing the tile's slice of step t
+  // of the outputs. A single step runs all tracks at once, the kernel splitting them over threads.
+  constexpr int64_t kSequenceTile = 256;
+  const int64_t tile = sequence ? kSequenceTile : n, tiles = (n + tile - 1) / tile;
+  // The inputs' sizes per track and step (z, R, mask, dt, is_init), in bytes.
+  const int64_t input_bytes[5] = {int64_t(points * 4 * item), int64_t(points * 16 * item), points, int64_t(item), 1};
+  const Tensor* inputs[5] = {&z, &R, &mask, &dt, &is_init};
+  auto run_tile = [&](int64_t index) {
+    const int64_t first = index * tile, count = std::min(tile, n - first);
+    const char* step_input[5];  // step t's slice of each input, for the tile's tracks
+    thread_local std::vector<char> buffer;
+    int64_t offset[5], total = 0;
+    if (sequence) {
+      for (int i = 0; i < 5; ++i) offset[i] = total, total += (steps * count * input_bytes[i] + 63) / 64 * 64;
+      buffer.resize(size_t(total) + 64);
+      char* base = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(buffer.data()) + 63) / 64 * 64);
+      for (int i = 0; i < 5; ++i) {
+        const char* from = static_cast<const char*>(inputs[i]->data_ptr()) + first * steps * input_bytes[i];
+        char* to = base + offset[i];
+        for (int64_t track = 0; track < count; ++track)
+          for (int64_t t = 0; t < steps; ++t)
+            std::memcpy(to + (t * count + track) * input_bytes[i], from + (track * steps + t) * input_bytes[i], size_t(input_bytes[i]));
+        step_input[i] = to;
+      }
+    } else {
+      for (int i = 0; i < 5; ++i) step_input[i] = static_cast<const char*>(inputs[i]->data_ptr());
     }
-    void* slice[12];
-    for (size_t k = 0; k < out.size(); ++k) slice[k] = at_step(out[k], t, per_step[k], k == kUpdates ? 1 : item);
-    a.prior_state = slice[kPriorState], a.prior_cov = slice[kPriorCov], a.post_state = slice[kPostState];
-    a.post_cov = slice[kPostCov], a.residual = slice[kResidual], a.innovation_cov = slice[kInnovationCov];
-    a.log_likelihood = slice[kLogLikelihood], a.updates = static_cast<uint8_t*>(slice[kUpdates]);
-    if (imm) a.prior_prob = slice[kPriorProb], a.prob = slice[kProb], a.model_state = slice[kModelState], a.model_cov = slice[kModelCov];
-    if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
-    else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+    // The tile's part of output k at step t (of a scratch's cycled rows where not kept).
+    auto output = [&](int k, int64_t t) {
+      const size_t size = k == kUpdates ? 1 : item;
+      return static_cast<void*>(static_cast<char*>(at_step(out[k], t, per_step[k], size)) + size_t(first * (per_step[k] / n)) * size);
+    };
+    auto carried = [&](const std::optional<Tensor>& x, int64_t per_track) {
+      return x.has_value() ? static_cast<const void*>(static_cast<const char*>(x->data_ptr()) + size_t(first * per_track) * item) : nullptr;
+    };
+    const int64_t slots = imm ? r : 1;
+    for (int64_t t = 0; t < steps; ++t) {
+      KbStep a{};
+      a.n = count, a.points = points, a.has_state = has_state || t > 0, a.fallback = fallback, a.n_models = r;
+      a.threads = sequence ? 1 : at::get_num_threads();
+      a.initial_acceleration_variance = initial_acceleration_variance;
+      a.models = models.data();
+      a.transition = imm ? transition->data_ptr<double>() : nullptr;
+      a.initial_probabilities = imm ? initial_probabilities->data_ptr<double>() : nullptr;
+      auto input = [&](int i) { return static_cast<const void*>(step_input[i] + t * count * input_bytes[i]); };
+      a.z = input(0), a.R = input(1), a.dt = input(3);
+      a.mask = static_cast<const uint8_t*>(input(2)), a.is_init = static_cast<const uint8_t*>(input(4));
+      if (t == 0) {
+        a.prob_in = carried(probabilities, r), a.state_in = carried(state, slots * 6), a.cov_in = carried(covariance, slots * 36);
+      } else {  // the previous step's outputs
+        a.state_in = output(state_out, t - 1), a.cov_in = output(cov_out, t - 1);
+        if (imm) a.prob_in = output(kProb, t - 1);
+      }
+      void* slice[12];
+      for (size_t k = 0; k < out.size(); ++k) slice[k] = output(int(k), t);
+      a.prior_state = slice[kPriorState], a.prior_cov = slice[kPriorCov], a.post_state = slice[kPostState];
+      a.post_cov = slice[kPostCov], a.residual = slice[kResidual], a.innovation_cov = slice[kInnovationCov];
+      a.log_likelihood = slice[kLogLikelihood], a.updates = static_cast<uint8_t*>(slice[kUpdates]);
+      if (imm) a.prior_prob = slice[kPriorProb], a.prob = slice[kProb], a.model_state = slice[kModelState], a.model_cov = slice[kModelCov];
+      if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
+      else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+    }
+  };
+  if (tiles == 1) {
+    run_tile(0);
+  } else {
+    kb_parallel(tiles, [](void* context, int64_t index) { (*static_cast<decltype(run_tile)*>(context))(index); }, &run_tile);
   }
   return returned();
 }

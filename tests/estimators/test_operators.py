@@ -51,11 +51,12 @@ def test_filter_step_passes_opcheck(imm, carried):
     torch.library.opcheck(ops.filter_step, _step_arguments(imm, carried=carried))
 
 
+@pytest.mark.parametrize("n", [5, 600], ids=["one-tile", "three-tiles"])  # the sequence runs tiles of 256 tracks
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
 @pytest.mark.parametrize("imm", [False, True], ids=["kf", "imm"])
-def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried):
-    steps = [_step_arguments(imm, carried=carried, seed=seed) for seed in range(3)]
-    inputs = [torch.stack([step[i] for step in steps]) for i in range(5)]  # time-major [T, N, ...]
+def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried, n):
+    steps = [_step_arguments(imm, carried=carried, seed=seed, n=n) for seed in range(3)]
+    inputs = [torch.stack([step[i] for step in steps], 1) for i in range(5)]  # [N, T, ...]; the outputs time-major
     rest = list(steps[0][5:])
     torch.library.opcheck(ops.filter_sequence, (*inputs, *rest))
     sequence = ops.filter_sequence(*inputs, *rest)
@@ -75,7 +76,7 @@ def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried):
         else:
             assert kept.shape == (0, *whole.shape[1:])
     # No steps: empty outputs of the sequence's shapes, the carried state still checked.
-    empty = ops.filter_sequence(*(t[:0] for t in inputs), *rest)
+    empty = ops.filter_sequence(*(t[:, :0] for t in inputs), *rest)
     assert [t.shape for t in empty] == [(0, *t.shape[1:]) for t in sequence]
 
 
