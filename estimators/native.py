@@ -11,9 +11,10 @@ threads across blocks), which is several times faster. ``ops.cpp`` registers the
 reads it:
 
 * ``kalmanbench::filter_step``: one KF or IMM step (:func:`run_step`);
-* ``kalmanbench::filter_sequence``: the same over whole ``[T, N]`` sequences in one call, the
-  outputs written straight into ``[T, N, ...]`` tensors (:func:`run_sequence`, what
-  ``rollout`` runs when no gradient is needed);
+* ``kalmanbench::filter_sequence``: the same over whole ``[N, T]`` sequences in one call, tiles
+  of 256 tracks through all their steps (a tile's inputs copied time-major into a buffer that
+  stays in cache), the outputs written straight into ``[T, N, ...]`` tensors
+  (:func:`run_sequence`, what ``rollout`` runs when no gradient is needed);
 * ``kalmanbench::imm_recursion``, ``imm_recursion_backward``: the IMM's whole-sequence
   recursion (a Kalman filter's as one mode) and its adjoint: the fast differentiable path of
   both filters on the CPU (:mod:`estimators.native_recursion`, which registers its autograd

@@ -81,24 +81,31 @@ inline void mixed_covariance(const Modes& prev, int64_t r, const Mixture& m, int
 
 // ---- prediction: x = F x0, P = sym(F P0 Fᵀ + Q) ----
 
-inline void predict(const double* F, const double* Q, const double* x0, const double* P0, double* x, double* P) {
-  double FP[kD * kD];
-  for (int a = 0; a < kD; ++a) {
-    double s = 0;
-    for (int k = 0; k < kD; ++k) s += F[kD * a + k] * x0[k];
-    x[a] = s;
-    for (int b = 0; b < kD; ++b) {
-      double t = 0;
-      for (int k = 0; k < kD; ++k) t += F[kD * a + k] * P0[kD * k + b];
-      FP[kD * a + b] = t;
-    }
-  }
+// C = op(A) op(B) for 6x6 row-major matrices, op transposing where asked (C = A, B must not alias).
+template <bool TransposeA, bool TransposeB> inline void product(const double* A, const double* B, double* C) {
   for (int a = 0; a < kD; ++a)
     for (int b = 0; b < kD; ++b) {
-      double t = Q[kD * a + b];
-      for (int k = 0; k < kD; ++k) t += FP[kD * a + k] * F[kD * b + k];
-      P[kD * a + b] = t;
+      double t = 0;
+      for (int k = 0; k < kD; ++k) t += (TransposeA ? A[kD * k + a] : A[kD * a + k]) * (TransposeB ? B[kD * b + k] : B[kD * k + b]);
+      C[kD * a + b] = t;
     }
+}
+
+// y = op(F) x.
+template <bool Transpose> inline void apply(const double* F, const double* x, double* y) {
+  for (int a = 0; a < kD; ++a) {
+    double s = 0;
+    for (int k = 0; k < kD; ++k) s += (Transpose ? F[kD * k + a] : F[kD * a + k]) * x[k];
+    y[a] = s;
+  }
+}
+
+inline void predict(const double* F, const double* Q, const double* x0, const double* P0, double* x, double* P) {
+  double FP[kD * kD];
+  apply<false>(F, x0, x);
+  product<false, false>(F, P0, FP);
+  product<false, true>(FP, F, P);
+  for (int e = 0; e < kD * kD; ++e) P[e] += Q[e];
   symmetrise(P);
 }
 
@@ -305,22 +312,9 @@ inline void update_backward(const double* z, const double* R, const double* x, c
 // The prediction's adjoint: G = sym(gP) is Q's gradient; x0's is Fᵀ gx, P0's Fᵀ G F.
 inline void predict_backward(const double* F, const double* gx, const double* G, double* gx0, double* gP0) {
   double GF[kD * kD];
-  for (int a = 0; a < kD; ++a) {
-    double s = 0;
-    for (int k = 0; k < kD; ++k) s += F[kD * k + a] * gx[k];
-    gx0[a] = s;
-    for (int b = 0; b < kD; ++b) {
-      double t = 0;
-      for (int k = 0; k < kD; ++k) t += G[kD * a + k] * F[kD * k + b];
-      GF[kD * a + b] = t;
-    }
-  }
-  for (int a = 0; a < kD; ++a)
-    for (int b = 0; b < kD; ++b) {
-      double t = 0;
-      for (int k = 0; k < kD; ++k) t += F[kD * k + a] * GF[kD * k + b];
-      gP0[kD * a + b] = t;
-    }
+  apply<true>(F, gx, gx0);
+  product<false, false>(G, F, GF);
+  product<true, false>(F, GF, gP0);
 }
 
 // The mixing's adjoint: from the gradients of x0_j, P0_j (symmetric) and c̄_j, those of the
