@@ -289,11 +289,13 @@ class Estimator(TensorDictModuleBase):
             # zero gradient the repair leaves there (0 * inf = NaN in every parameter's gradient).
             # So the outputs are built from the good tracks' own step, the float32 step of all left out.
             good = ~bad
-            outputs = self.step(*(t[good] for t in inputs), {k: v[good] for k, v in state.items()})
+            kept = self.step(*(t[good] for t in inputs), {k: v[good] for k, v in state.items()}) if good.any() else None
             rebuilt = {}
             for key, value in outputs.items():
-                whole = value.new_empty((*batch, *value.shape[1:]))
-                whole[good], whole[bad] = value, redo[key].to(value.dtype)
+                whole = value.new_empty(value.shape)
+                whole[bad] = redo[key].to(value.dtype)
+                if kept is not None:
+                    whole[good] = kept[key]
                 rebuilt[key] = whole
             return rebuilt
         repaired = {}

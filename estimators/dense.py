@@ -1,14 +1,16 @@
-"""Whole sequences of the IMM in dense batched tensors: its fast differentiable path (the
-Kalman filter's is :mod:`estimators.scan`), and the dense algebra both share.
+"""Whole sequences of the IMM (and of a Kalman filter, as its one-mode case): the filters' fast
+differentiable path, and the dense algebra it shares with :mod:`estimators.scan`.
 
 The reference step (:mod:`estimators.kalman`, :mod:`estimators.imm`) works on unrolled
 entries: exact and cheap per element, but a 6x6 product is dozens of tiny tensors, so autograd
-records thousands of nodes per step and training is bound by per-operation overhead. Here the
-same equations run on ``[N, r, 6, 6]`` tensors (batched matmul, Cholesky, triangular solves),
-about 200 operations a step whatever the batch, with ``F(dt)`` and ``Q(dt)`` of every step built
-once per sequence. The results equal the reference step's up to rounding (tested on every
-output and gradient); the estimators take this path where gradients are needed and the fused
-native kernel does not apply.
+records thousands of nodes per step and training is bound by per-operation overhead. Here
+each step updates once, with its points fused, ``F(dt)`` and ``Q(dt)`` of every step built once
+per sequence, and the recursion runs either on the CPU operator of
+:mod:`estimators.native_recursion` (float64, its adjoint written by hand: what the estimators
+take on the CPU) or in torch on ``[N, r, 6, 6]`` tensors (batched matmul, Cholesky, triangular
+solves; about 200 operations a step whatever the batch: CUDA, no compiler, ``native=False``;
+the Kalman filter takes the scan there). The results equal the reference step's up to
+rounding (tested on every output and gradient).
 
 Shapes: ``z [N, T, P, 4]``, ``R [N, T, P, 4, 4]``, ``mask [N, T, P]``, ``dt`` and ``is_init``
 ``[N, T]``; a model axis ``r`` sits after ``N`` inside the recurrence.

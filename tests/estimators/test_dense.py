@@ -248,13 +248,14 @@ def test_a_float32_track_repaired_in_float64_leaves_the_gradients_finite():
     with torch.no_grad():
         unrepaired = rollout(_reference(IMM(native=False, float64_fallback=False)), window)
     assert not torch.isfinite(unrepaired[keys.IMM_COVARIANCE][1]).all()  # the case is real
-    gradients = []
-    for dtype in (torch.float32, torch.float64):
-        imm = _reference(_imm().to(dtype))
-        cast = window.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
-        out = rollout(imm, cast, out_keys=[keys.POSTERIOR_STATE])
-        gradients.append(torch.autograd.grad(out[keys.POSTERIOR_STATE][..., :2].square().sum(),
-                                             [p for p in imm.parameters() if p.requires_grad]))
-    for single, double in zip(*gradients):
-        assert torch.isfinite(single).all()
-        torch.testing.assert_close(single.double(), double, rtol=1e-3, atol=1e-3)
+    for tracks in (window, window[1:]):  # with a healthy track beside it, and alone
+        gradients = []
+        for dtype in (torch.float32, torch.float64):
+            imm = _reference(_imm().to(dtype))
+            cast = tracks.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+            out = rollout(imm, cast, out_keys=[keys.POSTERIOR_STATE])
+            gradients.append(torch.autograd.grad(out[keys.POSTERIOR_STATE][..., :2].square().sum(),
+                                                 [p for p in imm.parameters() if p.requires_grad]))
+        for single, double in zip(*gradients):
+            assert torch.isfinite(single).all()
+            torch.testing.assert_close(single.double(), double, rtol=1e-3, atol=1e-3)
