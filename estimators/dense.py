@@ -200,7 +200,8 @@ def _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask,
     Returns its stacked outputs, which points update, and ``z``, ``R`` in the outputs' dtype."""
     dtype = torch.float64 if native else z.dtype
     if native:
-        z, R, dt, carry = widened(z, R, dt, carry)
+        z, R, dt = widened(z, R, dt)
+        carry = None if carry is None else widened(*carry)
     init_state, init_cov, used = initial_estimate(z, R, mask, initial_acceleration_variance)
     updates = mask & ~(used & is_init[..., None])
     fused_z, fused_R, any_point = fused_measurement(*widened(z, R), updates)

@@ -167,3 +167,17 @@ def test_training_on_the_cpu_takes_the_operator_and_native_false_the_torch_path(
     on_torch = rollout(make(False), seq, out_keys=[keys.POSTERIOR_STATE])
     assert not calls
     torch.testing.assert_close(on_operator[keys.POSTERIOR_STATE], on_torch[keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
+
+
+def test_more_models_than_the_operator_holds_take_the_torch_recursion_in_float64_with_a_carry():
+    # The operator declines nine models; the torch recursion then runs in the operator's
+    # float64, the carried float32 state widened with the inputs.
+    seq = random_sequence(batch=3, steps=8, n_points=2, seed=4)
+    make = lambda: IMM(models=[ConstantVelocity(0.3 + 0.1 * k, learnable=True) for k in range(9)])  # noqa: E731
+    reference = make()
+    reference.differentiable_sequence = lambda *args: None  # the step-by-step reference
+    whole = rollout(reference, seq)
+    imm = make()
+    first = rollout(imm, seq[:, :4])
+    second = rollout(imm, seq[:, 4:], state=first[:, -1])
+    torch.testing.assert_close(second[keys.POSTERIOR_STATE], whole[keys.POSTERIOR_STATE][:, 4:], rtol=1e-4, atol=1e-4)
