@@ -284,23 +284,18 @@ class Estimator(TensorDictModuleBase):
             return t.double() if t.is_floating_point() else t
 
         redo = self.step(*(widen(t) for t in inputs), {k: widen(v) for k, v in state.items()})
-        if torch.is_grad_enabled() and any(v.requires_grad for v in outputs.values()):
-            # A bad track's float32 values may be inf or NaN: backward would multiply them by the
-            # zero gradient the repair leaves there (0 * inf = NaN in every parameter's gradient).
-            # So the outputs are built from the good tracks' own step, the float32 step of all left out.
-            good = ~bad
-            kept = self.step(*(t[good] for t in inputs), {k: v[good] for k, v in state.items()}) if good.any() else None
-            rebuilt = {}
-            for key, value in outputs.items():
-                whole = value.new_empty(value.shape)
-                whole[bad] = redo[key].to(value.dtype)
-                if kept is not None:
-                    whole[good] = kept[key]
-                rebuilt[key] = whole
-            return rebuilt
+        # With gradients, a bad track's float32 values (maybe inf or NaN) must not stay in the
+        # graph: backward would multiply them by the zero gradient the repair leaves there
+        # (0 * inf = NaN in every parameter's gradient). The outputs are then built from the
+        # good tracks' own step, the float32 step of all left out.
+        rebuild = torch.is_grad_enabled() and any(v.requires_grad for v in outputs.values())
+        good = ~bad
+        kept = self.step(*(t[good] for t in inputs), {k: v[good] for k, v in state.items()}) if rebuild and good.any() else None
         repaired = {}
         for key, value in outputs.items():
-            value = value.clone()
-            value[bad] = redo[key].to(value.dtype)
-            repaired[key] = value
+            whole = value.new_empty(value.shape) if rebuild else value.clone()
+            if kept is not None:
+                whole[good] = kept[key]
+            whole[bad] = redo[key].to(value.dtype)
+            repaired[key] = whole
         return repaired
