@@ -24,14 +24,19 @@ constexpr int kD = 6;   // state
 constexpr int kZ = 4;   // fused measurement (position, velocity)
 constexpr double kLog2Pi = 1.8378770664093453;
 
-using Vec = double[kD];
-using Mat = double[kD * kD];
-
 struct Modes {  // the r model-matched Gaussians and their probabilities
   double prob[kMaxModels];
   double x[kMaxModels][kD];
   double P[kMaxModels][kD * kD];
 };
+
+inline void clear(Modes& m, int64_t r) {
+  for (int64_t j = 0; j < r; ++j) {
+    m.prob[j] = 0;
+    for (int i = 0; i < kD; ++i) m.x[j][i] = 0;
+    for (int i = 0; i < kD * kD; ++i) m.P[j][i] = 0;
+  }
+}
 
 inline void load_modes(Modes& m, int64_t r, const double* prob, const double* x, const double* P) {
   for (int64_t j = 0; j < r; ++j) {
@@ -48,6 +53,8 @@ inline void symmetrise(double* A) {
 
 // ---- mixing: c̄_j = Σ_i μ_i p_ij, μ_{i|j} = p_ij μ_i / c̄_j, the mixed x0_j and P0_j ----
 
+inline double clamp_tiny(double c) { return c < DBL_MIN ? DBL_MIN : c; }  // as torch's clamp_min(finfo.tiny)
+
 struct Mixture {
   double c_bar[kMaxModels], clamped[kMaxModels];
   double w[kMaxModels][kMaxModels];  // μ_{i|j}, [i][j]
@@ -59,7 +66,7 @@ inline void mix_means(const Modes& prev, int64_t r, const double* pi, Mixture& m
     double c = 0;
     for (int64_t i = 0; i < r; ++i) c += prev.prob[i] * pi[r * i + j];
     m.c_bar[j] = c;
-    m.clamped[j] = c < DBL_MIN ? DBL_MIN : c;
+    m.clamped[j] = clamp_tiny(c);
     for (int d = 0; d < kD; ++d) m.x0[j][d] = 0;
     for (int64_t i = 0; i < r; ++i) {
       m.w[i][j] = pi[r * i + j] * prev.prob[i] / m.clamped[j];
@@ -180,21 +187,18 @@ inline void mode_probabilities(const double* clamped, const double* log_likeliho
   for (int64_t j = 0; j < r; ++j) prob[j] = std::exp(a[j] - log_total);
 }
 
-struct TrackRange {
-  const KbRecursion* a;
-  int64_t parts;
-};
+inline int64_t part_begin(const KbRecursion& a, int64_t part) { return a.n * part / a.parts; }
 
-inline int64_t part_begin(int64_t n, int64_t parts, int64_t part) { return n * part / parts; }
+// Whether the track starts at step t (index s): no state before it.
+inline bool starts(const KbRecursion& a, int64_t s, int64_t t) { return a.is_init[s] || (t == 0 && !a.has_carry); }
 
 void forward_part(void* context, int64_t part) {
-  const auto& ctx = *static_cast<TrackRange*>(context);
-  const KbRecursion& a = *ctx.a;
+  const KbRecursion& a = *static_cast<const KbRecursion*>(context);
   const int64_t r = a.n_models, T = a.steps;
   int64_t failed = 0;
   Modes post;
   Mixture mix;
-  for (int64_t n = part_begin(a.n, ctx.parts, part); n < part_begin(a.n, ctx.parts, part + 1); ++n) {
+  for (int64_t n = part_begin(a, part); n < part_begin(a, part + 1); ++n) {
     if (a.has_carry) load_modes(post, r, a.carry_prob + r * n, a.carry_state + r * kD * n, a.carry_cov + r * kD * kD * n);
     for (int64_t t = 0; t < T; ++t) {
       const int64_t s = n * T + t;  // the (track, step) index
@@ -202,10 +206,10 @@ void forward_part(void* context, int64_t part) {
       double* prior_x = a.prior_state + r * kD * s;
       double* prior_P = a.prior_cov + r * kD * kD * s;
       double clamped[kMaxModels];
-      if (a.is_init[s] || (t == 0 && !a.has_carry)) {
+      if (starts(a, s, t)) {
         for (int64_t j = 0; j < r; ++j) {
           c_bar[j] = a.initial_probabilities[j];
-          clamped[j] = c_bar[j] < DBL_MIN ? DBL_MIN : c_bar[j];
+          clamped[j] = clamp_tiny(c_bar[j]);
           for (int d = 0; d < kD; ++d) prior_x[kD * j + d] = a.init_state[kD * s + d];
           for (int e = 0; e < kD * kD; ++e) prior_P[kD * kD * j + e] = a.init_cov[kD * kD * s + e];
         }
@@ -321,11 +325,7 @@ inline void predict_backward(const double* F, const double* gx, const double* G,
 // previous posterior (written to g) and of the Markov matrix (added to g_pi).
 inline void mix_backward(const Modes& prev, int64_t r, const double* pi, const Mixture& m, const double gx0[][kD],
                          const double gP0[][kD * kD], const double* g_c_bar, Modes& g, double* g_pi) {
-  for (int64_t i = 0; i < r; ++i) {
-    g.prob[i] = 0;
-    for (int d = 0; d < kD; ++d) g.x[i][d] = 0;
-    for (int e = 0; e < kD * kD; ++e) g.P[i][e] = 0;
-  }
+  clear(g, r);
   double g_w[kMaxModels][kMaxModels];
   for (int64_t j = 0; j < r; ++j) {
     const double* G = gP0[j];
@@ -373,19 +373,14 @@ inline void add(double* to, const double* from, int64_t count) {
 }
 
 void backward_part(void* context, int64_t part) {
-  const auto& ctx = *static_cast<TrackRange*>(context);
-  const KbRecursion& a = *ctx.a;
+  const KbRecursion& a = *static_cast<const KbRecursion*>(context);
   const int64_t r = a.n_models, T = a.steps;
   double* g_pi = a.grad_transition_parts + r * r * part;
   double* g_init_prob = a.grad_initial_parts + r * part;
   Modes g, prev;   // the gradient reaching step t's posterior; step t − 1's posterior
   Mixture mix;
-  for (int64_t n = part_begin(a.n, ctx.parts, part); n < part_begin(a.n, ctx.parts, part + 1); ++n) {
-    for (int64_t j = 0; j < r; ++j) {
-      g.prob[j] = 0;
-      for (int d = 0; d < kD; ++d) g.x[j][d] = 0;
-      for (int e = 0; e < kD * kD; ++e) g.P[j][e] = 0;
-    }
+  for (int64_t n = part_begin(a, part); n < part_begin(a, part + 1); ++n) {
+    clear(g, r);
     for (int64_t t = T - 1; t >= 0; --t) {
       const int64_t s = n * T + t;
       for (int64_t j = 0; j < r; ++j) {
@@ -423,15 +418,13 @@ void backward_part(void* context, int64_t part) {
         }
       }
       for (int64_t j = 0; j < r; ++j) symmetrise(gP_prior[j]);
-      if (a.is_init[s] || (t == 0 && !a.has_carry)) {  // the track starts here: nothing reaches step t − 1
+      if (starts(a, s, t)) {  // nothing reaches step t − 1
         for (int64_t j = 0; j < r; ++j) {
           g_init_prob[j] += g_c_bar[j];
           add(a.grad_init_state + kD * s, gx_prior[j], kD);
           add(a.grad_init_cov + kD * kD * s, gP_prior[j], kD * kD);
-          g.prob[j] = 0;
-          for (int d = 0; d < kD; ++d) g.x[j][d] = 0;
-          for (int e = 0; e < kD * kD; ++e) g.P[j][e] = 0;
         }
+        clear(g, r);
         continue;
       }
       if (t > 0) load_modes(prev, r, a.prob + r * (s - 1), a.state + r * kD * (s - 1), a.cov + r * kD * kD * (s - 1));
@@ -443,13 +436,9 @@ void backward_part(void* context, int64_t part) {
         for (int e = 0; e < kD * kD; ++e) a.grad_Q[kD * kD * model + e] = gP_prior[j][e];
         predict_backward(a.F + kD * kD * model, gx_prior[j], gP_prior[j], gx0[j], gP0[j]);
       }
-      Modes g_prev;
-      mix_backward(prev, r, a.transition, mix, gx0, gP0, g_c_bar, g_prev, g_pi);
-      for (int64_t j = 0; j < r; ++j) {  // step t − 1's output gradients are added at its turn
-        g.prob[j] = g_prev.prob[j];
-        for (int d = 0; d < kD; ++d) g.x[j][d] = g_prev.x[j][d];
-        for (int e = 0; e < kD * kD; ++e) g.P[j][e] = g_prev.P[j][e];
-      }
+      // Step t − 1's posterior gradient (its output gradients are added at its turn); what g
+      // held is spent (gx0, gP0, g_c_bar came from it).
+      mix_backward(prev, r, a.transition, mix, gx0, gP0, g_c_bar, g, g_pi);
     }
     if (a.has_carry) {
       for (int64_t j = 0; j < r; ++j) {
@@ -463,12 +452,7 @@ void backward_part(void* context, int64_t part) {
 
 }  // namespace
 
-void kb_imm_recursion(const KbRecursion& a) {
-  TrackRange ctx{&a, a.parts};
-  kb_parallel(a.parts, forward_part, &ctx);
-}
+// The parts read the arguments only (they write through its pointers).
+void kb_imm_recursion(const KbRecursion& a) { kb_parallel(a.parts, forward_part, const_cast<KbRecursion*>(&a)); }
 
-void kb_imm_recursion_backward(const KbRecursion& a) {
-  TrackRange ctx{&a, a.parts};
-  kb_parallel(a.parts, backward_part, &ctx);
-}
+void kb_imm_recursion_backward(const KbRecursion& a) { kb_parallel(a.parts, backward_part, const_cast<KbRecursion*>(&a)); }
