@@ -13,8 +13,8 @@ reads it:
 * ``kalmanbench::filter_step``: one KF or IMM step (:func:`run_step`);
 * ``kalmanbench::filter_sequence``: the same over whole ``[N, T]`` sequences in one call, tiles
   of 256 tracks through all their steps (a tile's inputs copied time-major into a buffer that
-  stays in cache), the outputs written straight into ``[T, N, ...]`` tensors
-  (:func:`run_sequence`, what ``rollout`` runs when no gradient is needed);
+  stays in cache), each step's kept outputs streamed from a scratch in cache into ``[T, N, ...]``
+  tensors (:func:`run_sequence`, what ``rollout`` runs when no gradient is needed);
 * ``kalmanbench::imm_recursion``, ``imm_recursion_backward``: the IMM's whole-sequence
   recursion (a Kalman filter's as one mode) and its adjoint: the fast differentiable path of
   both filters on the CPU (:mod:`estimators.native_recursion`, which registers its autograd
@@ -23,6 +23,10 @@ reads it:
   recurrence over a sequence, its implied covariances, and its training forward and backward
   (:mod:`estimators.native_kalmannet`, which registers the training operator's autograd
   formula).
+
+Large outputs (a sequence's, KalmanNet's training tape) take their memory from a
+pool that keeps what the caller frees for the next call (:func:`release_memory` frees it):
+fresh memory's page faults cost more than the kernels writing it.
 
 Every operator has a fake implementation (registered here), so ``torch.compile``,
 ``torch.export`` and ``torch.library.opcheck`` trace through them. Which estimator runs on
@@ -296,6 +300,15 @@ def _output_names(imm: bool) -> list:
     names = [keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_RESIDUAL,
              keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD, keys.INNOVATION_MASK]
     return names + ([keys.IMM_PRIOR_PROBABILITIES, keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE] if imm else [])
+
+
+def release_memory() -> None:
+    """Free the idle memory the operators keep for their next call's large outputs (KalmanNet's
+    training tape, the sequence operators' outputs): memory a caller has freed stays with the
+    process until then, so that the next call of a similar size writes into pages already
+    mapped instead of faulting fresh ones in."""
+    if available():
+        torch.ops.kalmanbench.release_memory()
 
 
 def all_known(shape, device=None) -> Tensor:

@@ -114,11 +114,6 @@ def run_kalmannet(
     return dict(zip((*_SEQUENCE_OUTPUTS, *_COVARIANCE_OUTPUTS), outputs))
 
 
-def release_training_memory() -> None:
-    """Free the idle training tape that the training operator keeps for the next batch."""
-    torch.ops.kalmanbench.release_training_memory()
-
-
 def train_kalmannet(network, initial_hidden, state_scale, z, updates, transition, is_init, init_state, state: dict) -> dict:
     """:func:`run_kalmannet` (without covariances) differentiable in the network's weights.
 

@@ -428,3 +428,5 @@ void kb_kalman_step_float32(KbStep& a) { run<float, kalman_block<float, float>, 
 void kb_kalman_step_float64(KbStep& a) { run<double, kalman_block<double, double>, nullptr>(a); }
 void kb_imm_step_float32(KbStep& a) { run<float, imm_block<float, float>, imm_block<double, float>>(a); }
 void kb_imm_step_float64(KbStep& a) { run<double, imm_block<double, double>, nullptr>(a); }
+void kb_stream_copy(void* to, const void* from, size_t bytes) { stream_copy(to, from, bytes); }
+void kb_stream_fence() { stream_fence(); }

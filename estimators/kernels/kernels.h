@@ -4,6 +4,7 @@
 // cross-compiled for aarch64 by the tests); only ops.cpp sees torch.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 
 // ---- Kalman filter and IMM steps (filters.cpp) ----
@@ -38,6 +39,11 @@ void kb_kalman_step_float32(KbStep& a);
 void kb_kalman_step_float64(KbStep& a);
 void kb_imm_step_float32(KbStep& a);
 void kb_imm_step_float64(KbStep& a);
+// memcpy into memory that is read much later (a sequence's outputs, from the step's scratch):
+// streaming stores where the CPU has them, so the target's lines are not read first and the
+// scratch stays in cache. kb_stream_fence() before another thread reads the target.
+void kb_stream_copy(void* to, const void* from, size_t bytes);
+void kb_stream_fence();
 
 // ---- The IMM's differentiable whole-sequence recursion (recursion.cpp) ----
 

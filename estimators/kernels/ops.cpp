@@ -12,7 +12,8 @@
 //   kalmanbench::kalmannet         KalmanNet's recurrence over [N, T] sequences
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
-//   kalmanbench::release_training_memory, tape_shape: the training tape's pool and shape
+//   kalmanbench::release_memory    frees the idle memory kept for large outputs (the pool)
+//   kalmanbench::tape_shape        the training tape's shape
 //   kalmanbench::parallel_threads  how many threads the kernels' parallel loop uses (a check)
 
 #include <ATen/Parallel.h>
@@ -80,6 +81,70 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
   return t.scalar_type();
 }
 
+// Large outputs' memory, reused across calls: KalmanNet's training tape (~160 MB in float32
+// for batch 256, T = 100, one point per step) and the sequence operators' outputs (GBs for
+// 100k tracks). First-touching fresh memory costs page faults and the kernel zeroing each page:
+// ~0.2 ms per MB measured, a third of KalmanNet's backward, and more than the filter writing a
+// sequence's outputs (on a VM up to 5x, varying from call to call). A pooled tensor is an
+// ordinary tensor whose deleter hands its memory back here; the kKept largest idle buffers are
+// kept for the next call (release_memory frees them). On Linux they are asked for 2 MB pages:
+// fewer faults, and the tape's rows, a whole sequence apart, miss the TLB less.
+struct MemoryPool {
+  static constexpr size_t kKept = 24;  // a sequence's outputs (KalmanNet's 17, the IMM's 12), the tape and its deltas
+  static constexpr size_t kPooled = size_t(2) << 20;  // smaller blocks: the malloc heap reuses them
+  std::mutex mutex;
+  std::vector<std::pair<void*, size_t>> idle;  // (memory, bytes), at most kKept
+
+  static MemoryPool& get() {
+    static MemoryPool* pool = new MemoryPool;  // never destroyed: a tensor may outlive static destructors
+    return *pool;
+  }
+  // Memory for `bytes` (the smallest idle buffer that holds it and is not twice as large, so a
+  // small request does not hold a large buffer, else fresh), and its size.
+  std::pair<void*, size_t> take(size_t bytes) {
+    {
+      std::lock_guard<std::mutex> lock(mutex);
+      auto best = idle.end();
+      for (auto it = idle.begin(); it != idle.end(); ++it)
+        if (it->second >= bytes && it->second / 2 <= bytes && (best == idle.end() || it->second < best->second)) best = it;
+      if (best != idle.end()) {
+        const auto buffer = *best;
+        idle.erase(best);
+        return buffer;
+      }
+    }
+    constexpr size_t huge = size_t(2) << 20;
+    const size_t rounded = (bytes + huge - 1) / huge * huge;
+    void* memory = std::aligned_alloc(huge, rounded);
+    TORCH_CHECK(memory != nullptr, "kalmanbench: cannot allocate ", rounded >> 20, " MiB for a kernel's outputs");
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    madvise(memory, rounded, MADV_HUGEPAGE);
+#endif
+    return {memory, rounded};
+  }
+  // Keeps the kKept largest buffers.
+  void give(void* memory, size_t bytes) {
+    std::lock_guard<std::mutex> lock(mutex);
+    idle.emplace_back(memory, bytes);
+    std::sort(idle.begin(), idle.end(), [](const auto& a, const auto& b) { return a.second > b.second; });
+    while (idle.size() > kKept) std::free(idle.back().first), idle.pop_back();
+  }
+  void release() {
+    std::lock_guard<std::mutex> lock(mutex);
+    for (auto& buffer : idle) std::free(buffer.first);
+    idle.clear();
+  }
+};
+
+// An uninitialised tensor, its memory from the pool where it is large enough to matter.
+Tensor pooled_empty(const Shape& shape, const at::TensorOptions& options) {
+  const size_t bytes = size_t(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>())) *
+                       c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
+  if (bytes < MemoryPool::kPooled) return at::empty(shape, options);
+  const auto [memory, held] = MemoryPool::get().take(bytes);
+  return at::from_blob(memory, shape, [held = held](void* p) { MemoryPool::get().give(p, held); }, options);
+}
+
 // ---- filter_step, filter_sequence ----
 
 // One KF or IMM step over every track, or (`sequence`) a whole one, T >= 0 steps: then the inputs
@@ -138,59 +203,56 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
   const int outputs = imm ? kOutputs : kPriorProb;
   TORCH_CHECK(keep.empty() || int64_t(keep.size()) == outputs, "kalmanbench::", op, ": keep has one flag per output (", outputs,
               "), got ", keep.size());
-  // A sequence's output that is not kept is written into a scratch of one step (two for the
-  // state the next step reads), reused along the sequence, and returned with no steps.
-  const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
-  auto rows = [&](int k) -> int64_t {
-    if (keep.empty() || keep[k]) return steps;
-    return std::min<int64_t>(steps, (k == state_out || k == cov_out || (imm && k == kProb)) ? 2 : 1);
-  };
-  // Outputs, and each one's elements per step (for step t's slice).
+  // Outputs, and each one's elements per track and step. A sequence returns those it keeps
+  // [T, N, ...] and the others with no steps.
   const auto options = z.options();
   std::vector<Tensor> out;
-  std::vector<int64_t> per_step;
+  std::vector<int64_t> per_track;
   auto add = [&](const Shape& shape, at::ScalarType type = at::ScalarType::Undefined) {
-    Shape full = sequence ? Shape{rows(int(out.size()))} : Shape{};
+    const bool kept = keep.empty() || keep[out.size()];
+    Shape full = sequence ? Shape{kept ? steps : 0, n} : Shape{n};
     full.insert(full.end(), shape.begin(), shape.end());
-    out.push_back(at::empty(full, options.dtype(type == at::ScalarType::Undefined ? dtype : type)));
-    per_step.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
+    const auto typed = options.dtype(type == at::ScalarType::Undefined ? dtype : type);
+    out.push_back(sequence && kept ? pooled_empty(full, typed) : at::empty(full, typed));
+    per_track.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
   };
-  add({n, 6}), add({n, 6, 6}), add({n, 6}), add({n, 6, 6}), add({n, points, 4}), add({n, points, 4, 4}), add({n, points});
-  add({n, points}, at::kBool);
-  if (imm) add({n, r}), add({n, r}), add({n, r, 6}), add({n, r, 6, 6});
-  auto returned = [&] {
-    if (sequence)
-      for (int k = 0; k < outputs; ++k)
-        if (out[k].size(0) != steps) out[k] = out[k].narrow(0, 0, 0);
-    return out;
-  };
-  if (n == 0 || steps == 0) return returned();
+  add({6}), add({6, 6}), add({6}), add({6, 6}), add({points, 4}), add({points, 4, 4}), add({points});
+  add({points}, at::kBool);
+  if (imm) add({r}), add({r}), add({r, 6}), add({r, 6, 6});
+  if (n == 0 || steps == 0) return out;
 
   const size_t item = dtype == at::kFloat ? 4 : 8;
-  // Step `step`'s slice of a sequence's array (a scratch of fewer rows is cycled through).
-  auto at_step = [&](const Tensor& t, int64_t step, int64_t count, size_t size) {
-    const int64_t slot = sequence ? step % t.size(0) : 0;
-    return static_cast<void*>(static_cast<char*>(t.data_ptr()) + size_t(slot * count) * size);
-  };
   const bool single = dtype == at::kFloat;
-  // A sequence runs tile by tile (kSequenceTile tracks, tiles across threads): a tile's inputs,
-  // contiguous in the [N, T, ...] inputs, are copied time-major into a small buffer that stays
-  // in cache, and its T steps run one after another, each writing the tile's slice of step t
-  // of the outputs. A single step runs all tracks at once, the kernel splitting them over threads.
+  auto size_of = [&](int k) { return k == kUpdates ? size_t(1) : item; };
+  // A sequence runs tile by tile (kSequenceTile tracks, tiles across threads). A tile's inputs,
+  // contiguous in the [N, T, ...] inputs, are copied time-major into a buffer, and its T steps
+  // run one after another on a scratch of one step's outputs (two for the state the next step
+  // reads) that stays in cache; the kept ones are streamed from it into step t's slice of the
+  // outputs, which are not read again here (no read for ownership of their lines, and the
+  // scratch is not evicted). A single step runs all tracks at once straight into the outputs,
+  // the kernel splitting them over threads.
   constexpr int64_t kSequenceTile = 256;
   const int64_t tile = sequence ? kSequenceTile : n, tiles = (n + tile - 1) / tile;
+  const int state_out = imm ? kModelState : kPostState, cov_out = imm ? kModelCov : kPostCov;
+  auto scratch_rows = [&](int k) { return (k == state_out || k == cov_out || (imm && k == kProb)) ? 2 : 1; };
   // The inputs' sizes per track and step (z, R, mask, dt, is_init), in bytes.
   const int64_t input_bytes[5] = {int64_t(points * 4 * item), int64_t(points * 16 * item), points, int64_t(item), 1};
   const Tensor* inputs[5] = {&z, &R, &mask, &dt, &is_init};
+  auto aligned = [](std::vector<char>& buffer, size_t bytes) {
+    buffer.resize(bytes + 63);
+    return reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(buffer.data()) + 63) / 64 * 64);
+  };
+  auto round_up = [](int64_t bytes) { return (bytes + 63) / 64 * 64; };
   auto run_tile = [&](int64_t index) {
     const int64_t first = index * tile, count = std::min(tile, n - first);
     const char* step_input[5];  // step t's slice of each input, for the tile's tracks
-    thread_local std::vector<char> buffer;
-    int64_t offset[5], total = 0;
+    char* scratch[kOutputs];    // row 0 of each output's scratch (a sequence's)
+    int64_t scratch_row[kOutputs];
     if (sequence) {
-      for (int i = 0; i < 5; ++i) offset[i] = total, total += (steps * count * input_bytes[i] + 63) / 64 * 64;
-      buffer.resize(size_t(total) + 64);
-      char* base = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(buffer.data()) + 63) / 64 * 64);
+      thread_local std::vector<char> input_buffer, output_buffer;
+      int64_t offset[5], total = 0;
+      for (int i = 0; i < 5; ++i) offset[i] = total, total += round_up(steps * count * input_bytes[i]);
+      char* base = aligned(input_buffer, size_t(total));
       for (int i = 0; i < 5; ++i) {
         const char* from = static_cast<const char*>(inputs[i]->data_ptr()) + first * steps * input_bytes[i];
         char* to = base + offset[i];
@@ -199,16 +261,24 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
             std::memcpy(to + (t * count + track) * input_bytes[i], from + (track * steps + t) * input_bytes[i], size_t(input_bytes[i]));
         step_input[i] = to;
       }
+      int64_t out_offset[kOutputs];
+      total = 0;
+      for (int k = 0; k < outputs; ++k) {
+        scratch_row[k] = round_up(count * per_track[k] * int64_t(size_of(k)));
+        out_offset[k] = total, total += scratch_rows(k) * scratch_row[k];
+      }
+      char* scratch_base = aligned(output_buffer, size_t(total));
+      for (int k = 0; k < outputs; ++k) scratch[k] = scratch_base + out_offset[k];
     } else {
       for (int i = 0; i < 5; ++i) step_input[i] = static_cast<const char*>(inputs[i]->data_ptr());
     }
-    // The tile's part of output k at step t (of a scratch's cycled rows where not kept).
-    auto output = [&](int k, int64_t t) {
-      const size_t size = k == kUpdates ? 1 : item;
-      return static_cast<void*>(static_cast<char*>(at_step(out[k], t, per_step[k], size)) + size_t(first * (per_step[k] / n)) * size);
+    // Where the step kernel writes output k at step t: a sequence's scratch, else the output.
+    auto output = [&](int k, int64_t t) -> void* {
+      if (sequence) return scratch[k] + (t % scratch_rows(k)) * scratch_row[k];
+      return out[k].data_ptr();
     };
-    auto carried = [&](const std::optional<Tensor>& x, int64_t per_track) {
-      return x.has_value() ? static_cast<const void*>(static_cast<const char*>(x->data_ptr()) + size_t(first * per_track) * item) : nullptr;
+    auto carried = [&](const std::optional<Tensor>& x, int64_t per) {
+      return x.has_value() ? static_cast<const void*>(static_cast<const char*>(x->data_ptr()) + size_t(first * per) * item) : nullptr;
     };
     const int64_t slots = imm ? r : 1;
     for (int64_t t = 0; t < steps; ++t) {
@@ -228,22 +298,29 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
         a.state_in = output(state_out, t - 1), a.cov_in = output(cov_out, t - 1);
         if (imm) a.prob_in = output(kProb, t - 1);
       }
-      void* slice[12];
-      for (size_t k = 0; k < out.size(); ++k) slice[k] = output(int(k), t);
+      void* slice[kOutputs];
+      for (int k = 0; k < outputs; ++k) slice[k] = output(k, t);
       a.prior_state = slice[kPriorState], a.prior_cov = slice[kPriorCov], a.post_state = slice[kPostState];
       a.post_cov = slice[kPostCov], a.residual = slice[kResidual], a.innovation_cov = slice[kInnovationCov];
       a.log_likelihood = slice[kLogLikelihood], a.updates = static_cast<uint8_t*>(slice[kUpdates]);
       if (imm) a.prior_prob = slice[kPriorProb], a.prob = slice[kProb], a.model_state = slice[kModelState], a.model_cov = slice[kModelCov];
       if (imm) single ? kb_imm_step_float32(a) : kb_imm_step_float64(a);
       else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
+      if (sequence)
+        for (int k = 0; k < outputs; ++k)
+          if (out[k].size(0) == steps) {
+            const size_t size = size_of(k), track_bytes = size_t(per_track[k]) * size;
+            kb_stream_copy(static_cast<char*>(out[k].data_ptr()) + size_t(t * n + first) * track_bytes, slice[k], size_t(count) * track_bytes);
+          }
     }
+    if (sequence) kb_stream_fence();  // before another thread (the caller) reads the streamed outputs
   };
   if (tiles == 1) {
     run_tile(0);
   } else {
     kb_parallel(tiles, [](void* context, int64_t index) { (*static_cast<decltype(run_tile)*>(context))(index); }, &run_tile);
   }
-  return returned();
+  return out;
 }
 
 std::vector<Tensor> filter_step(const Tensor& z, const Tensor& R, const Tensor& mask, const Tensor& dt, const Tensor& is_init,
@@ -301,63 +378,6 @@ int64_t padded_tracks(int64_t n, at::ScalarType dtype) {
   return (n + lanes - 1) / lanes * lanes;
 }
 
-// The training tape's memory (~160 MB in float32 for batch 256, T = 100, one point per step),
-// reused across batches: first-touching fresh memory costs ~0.2 ms per MB in page faults
-// (measured), a third of the backward. The tape is an ordinary tensor whose deleter hands the
-// memory back here; one idle buffer (the largest) is kept. On Linux it is asked for 2 MB
-// pages: the tape's rows lie a whole sequence apart, and fewer of a block's stores then miss
-// the TLB.
-struct TapePool {
-  static constexpr size_t kKept = 2;  // the forward's tape and the backward's deltas
-  std::mutex mutex;
-  std::vector<std::pair<void*, size_t>> idle;  // (memory, bytes), at most kKept
-
-  static TapePool& get() {
-    static TapePool pool;
-    return pool;
-  }
-  // Memory for `bytes` (the smallest idle buffer that holds it, else fresh), and its size.
-  std::pair<void*, size_t> take(size_t bytes) {
-    {
-      std::lock_guard<std::mutex> lock(mutex);
-      auto best = idle.end();
-      for (auto it = idle.begin(); it != idle.end(); ++it)
-        if (it->second >= bytes && (best == idle.end() || it->second < best->second)) best = it;
-      if (best != idle.end()) {
-        const auto buffer = *best;
-        idle.erase(best);
-        return buffer;
-      }
-    }
-    constexpr size_t huge = size_t(2) << 20;
-    const size_t rounded = (bytes + huge - 1) / huge * huge;
-    void* memory = std::aligned_alloc(huge, rounded);
-    TORCH_CHECK(memory != nullptr, "kalmanbench: cannot allocate KalmanNet's training tape (", rounded >> 20, " MiB)");
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    madvise(memory, rounded, MADV_HUGEPAGE);
-#endif
-    return {memory, rounded};
-  }
-  // Keeps the kKept largest buffers.
-  void give(void* memory, size_t bytes) {
-    std::lock_guard<std::mutex> lock(mutex);
-    idle.emplace_back(memory, bytes);
-    std::sort(idle.begin(), idle.end(), [](const auto& a, const auto& b) { return a.second > b.second; });
-    while (idle.size() > kKept) std::free(idle.back().first), idle.pop_back();
-  }
-  void release() {
-    std::lock_guard<std::mutex> lock(mutex);
-    for (auto& buffer : idle) std::free(buffer.first);
-    idle.clear();
-  }
-};
-
-Tensor tape_tensor(int64_t rows, int64_t columns, at::ScalarType dtype) {
-  const size_t bytes = size_t(rows) * size_t(columns) * (dtype == at::kFloat ? 4 : 8);
-  const auto [memory, held] = TapePool::get().take(std::max<size_t>(bytes, 1));
-  return at::from_blob(memory, {rows, columns}, [held = held](void* p) { TapePool::get().give(p, held); },
-                       at::TensorOptions().dtype(dtype));
-}
 
 // The inputs every KalmanNet operator shares, checked, into `a`.
 struct Sequence {
@@ -407,7 +427,7 @@ std::vector<Tensor> forward(const char* op, KbKalmanNet& a, const Sequence& s, c
   for (size_t k = 0; k < state.size(); ++k) a.state_in[k] = state[k].data_ptr();
   const auto options = init_state.options();
   auto empty = [&](Shape shape, at::ScalarType type = at::ScalarType::Undefined) {
-    return at::empty(shape, options.dtype(type == at::ScalarType::Undefined ? dtype : type));
+    return pooled_empty(shape, options.dtype(type == at::ScalarType::Undefined ? dtype : type));
   };
   std::vector<Tensor> out = {empty({n, steps, 6})};
   for (int k = 0; k < kStates; ++k) out.push_back(empty({n, steps, kStateSizes[k]}));
@@ -564,7 +584,7 @@ std::vector<Tensor> kalmannet_train(at::TensorList weights, const Tensor& initia
   auto out = forward("kalmannet_train", a, s, initial_q, initial_sigma, initial_s, init_state, state, std::nullopt, std::nullopt);
   const auto offsets = tape_offsets(a.in_mult);
   a.n_pad = padded_tracks(s.n, s.dtype);
-  Tensor tape = tape_tensor(offsets[kTapeD5], s.steps * s.points * a.n_pad, s.dtype);
+  Tensor tape = pooled_empty({offsets[kTapeD5], s.steps * s.points * a.n_pad}, at::TensorOptions().dtype(s.dtype));
   a.tape = tape.data_ptr(), a.tape_offsets = offsets.data();
   if (s.n > 0 && s.steps > 0) s.dtype == at::kFloat ? kb_kalmannet_float32(a) : kb_kalmannet_float64(a);
   out.push_back(tape);
@@ -603,7 +623,7 @@ std::vector<Tensor> kalmannet_backward(at::TensorList weights, const std::option
   check(residual, op, "residual", dtype, {n, steps, points, 4});
   const int64_t columns = steps * points * a.n_pad;
   check(tape, op, "tape", dtype, {offsets[kTapeD5], columns});
-  const Tensor deltas = tape_tensor(offsets.back() - offsets[kTapeD5], columns, dtype);
+  const Tensor deltas = pooled_empty({offsets.back() - offsets[kTapeD5], columns}, at::TensorOptions().dtype(dtype));
   a.has_state = has_state, a.gain = gain.data_ptr(), a.residual = residual.data_ptr();
   a.tape = tape.data_ptr(), a.tape_deltas = deltas.data_ptr(), a.tape_offsets = offsets.data();
   if (grad_prior.has_value()) a.grad_prior = check(*grad_prior, op, "grad_prior", dtype, {n, steps, 6}).data_ptr();
@@ -649,7 +669,7 @@ std::vector<Tensor> kalmannet_backward(at::TensorList weights, const std::option
   return grads;
 }
 
-void release_training_memory() { TapePool::get().release(); }
+void release_memory() { MemoryPool::get().release(); }
 
 // How many distinct threads kb_parallel runs `parts` parts on: the kernels' threading as
 // built (ATen's parallel_for is inline OpenMP; without -fopenmp it is one thread).
@@ -701,7 +721,7 @@ TORCH_LIBRARY(kalmanbench, m) {
       "imm_recursion_backward(Tensor transition, Tensor initial_probabilities, Tensor z, Tensor R, Tensor valid, "
       "Tensor is_init, Tensor init_state, Tensor init_cov, Tensor F, Tensor Q, Tensor? carry_prob, Tensor? carry_state, "
       "Tensor? carry_cov, Tensor[] outputs, Tensor?[] grads) -> Tensor[]");
-  m.def("release_training_memory() -> ()", &release_training_memory);
+  m.def("release_memory() -> ()", &release_memory);
   m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);
   m.def("parallel_threads(int parts) -> int", &parallel_threads);
 }

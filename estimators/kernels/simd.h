@@ -125,6 +125,21 @@ template <typename V> inline void stream(void* p, V v) {
   std::memcpy(p, &v, sizeof(V));
 #endif
 }
+// memcpy through stream() (kb_stream_copy): the bytes before the first and after the last
+// aligned vector of `to` by plain stores.
+inline void stream_copy(void* to, const void* from, size_t bytes) {
+  char* d = static_cast<char*>(to);
+  const char* s = static_cast<const char*>(from);
+  const size_t head = std::min(bytes, (kVectorBytes - reinterpret_cast<uintptr_t>(d) % kVectorBytes) % kVectorBytes);
+  std::memcpy(d, s, head);
+  d += head, s += head, bytes -= head;
+  for (; bytes >= size_t(kVectorBytes); d += kVectorBytes, s += kVectorBytes, bytes -= kVectorBytes) {
+    vfloat v;
+    std::memcpy(&v, s, sizeof(v));
+    stream(d, v);
+  }
+  std::memcpy(d, s, bytes);
+}
 inline void stream_fence() {
 #if defined(__x86_64__) || defined(_M_X64)
   _mm_sfence();  // streaming stores are weakly ordered

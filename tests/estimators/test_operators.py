@@ -80,6 +80,35 @@ def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried, n
     assert [t.shape for t in empty] == [(0, *t.shape[1:]) for t in sequence]
 
 
+def test_large_sequence_outputs_reuse_freed_memory_and_never_share_a_live_one():
+    # A sequence's outputs of 2 MB and more come from a pool that keeps what the caller frees
+    # for the next call (fresh pages' faults cost more than writing them).
+    seq = random_sequence(batch=3000, steps=30, n_points=1, dtype=torch.float64, seed=4)
+    other = random_sequence(batch=3000, steps=30, n_points=1, dtype=torch.float64, seed=5)
+    kf = KalmanFilter()
+
+    def pooled(td):  # (address, bytes) of each output's memory that the pool serves
+        storages = [t.untyped_storage() for t in td.values(True, True)]
+        return {(s.data_ptr(), s.nbytes()) for s in storages if s.nbytes() >= 2 << 20}
+
+    with torch.no_grad():
+        native.release_memory()
+        first = rollout(kf, seq)
+        expected = first.clone()
+        torch.testing.assert_close(first, rollout(KalmanFilter(native=False), seq), rtol=1e-9, atol=1e-9)
+        second = rollout(kf, other)  # while the first's outputs live
+        assert len(pooled(first)) == 6 and len(pooled(second)) == 6
+        for address, size in pooled(first):
+            assert all(address + size <= a or a + s <= address for a, s in pooled(second))
+        assert (first == expected).all()  # the second call wrote nowhere near them
+        memory = pooled(first)
+        del first
+        third = rollout(kf, seq)
+        assert pooled(third) == memory
+        assert (third == expected).all()
+        native.release_memory()
+
+
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
 def test_kalmannet_operators_pass_opcheck(carried):
     args = _kalmannet_arguments(train=False, carried=carried)
