@@ -27,6 +27,7 @@ import recipes  # noqa: F401  (first: the product's process settings, as under t
 
 import argparse
 import json
+import os
 import platform
 import resource
 import subprocess
@@ -39,7 +40,10 @@ from results_io import write_json  # a sibling module: the scripts run from benc
 
 STEPS = 100
 N_POINTS = 1  # one 4-D point per step, the peers' setting (docs/design.md "Speed")
-ROLLOUT_MEMORY = 8 << 30  # bytes the kept outputs of a rollout may take (24 GB machines)
+# Bytes a rollout's kept outputs and the two copies of the inputs may take: 60% of the
+# machine's memory (14 GB on 24 GB machines), leaving room for the rest of the process.
+ROLLOUT_MEMORY = int(0.6 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+INPUT_NUMBERS = 23  # per track-step: z 4, R 16, and mask, dt, is_init (one each, counted as numbers)
 
 
 def make_estimator(name: str, dtype: torch.dtype, compile: bool, native: bool):
@@ -81,9 +85,10 @@ def run_ours(name: str, impl: str, n_tracks: int, dtype_name: str, repeats: int,
 
     # rollout keeps every output of every step (about 110 numbers a track-step for the KF, 290
     # for the IMM), or with out_keys only the state a tracker carries (42 and 172): each is
-    # measured where it fits in ROLLOUT_MEMORY, beside a copy of the inputs.
+    # measured where it fits in ROLLOUT_MEMORY with the inputs twice (per step, and [N, T]).
     numbers = {"all": 110 if name == "kf" else 290, "state": 42 if name == "kf" else 172}
-    fits = {what: (count + 25) * n_tracks * STEPS * torch.finfo(dtype).bits // 8 <= ROLLOUT_MEMORY for what, count in numbers.items()}
+    fits = {what: (count + 2 * INPUT_NUMBERS) * n_tracks * STEPS * torch.finfo(dtype).bits // 8 <= ROLLOUT_MEMORY
+            for what, count in numbers.items()}
     sequence = torch.stack(steps, 1) if any(fits.values()) else None  # [N, T] for rollout, the same data
     out_keys = {"all": None, "state": list(estimator.state_keys)}
     with torch.no_grad():
