@@ -24,7 +24,7 @@ reads it:
   (:mod:`estimators.native_kalmannet`, which registers the training operator's autograd
   formula).
 
-Large outputs (a sequence's, KalmanNet's training tape) take their memory from a
+Large outputs (a step's or a sequence's, KalmanNet's training tape) take their memory from a
 pool that keeps what the caller frees for the next call (:func:`release_memory` frees it):
 fresh memory's page faults cost more than the kernels writing it.
 
@@ -304,7 +304,7 @@ def _output_names(imm: bool) -> list:
 
 def release_memory() -> None:
     """Free the idle memory the operators keep for their next call's large outputs (KalmanNet's
-    training tape, the sequence operators' outputs): memory a caller has freed stays with the
+    training tape, a step's or a sequence's outputs): memory a caller has freed stays with the
     process until then, so that the next call of a similar size writes into pages already
     mapped instead of faulting fresh ones in."""
     if available():

@@ -82,15 +82,16 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
 }
 
 // Large outputs' memory, reused across calls: KalmanNet's training tape (~160 MB in float32
-// for batch 256, T = 100, one point per step) and the sequence operators' outputs (GBs for
-// 100k tracks). First-touching fresh memory costs page faults and the kernel zeroing each page:
+// for batch 256, T = 100, one point per step) and the kernels' outputs: a sequence's (GBs for
+// 100k tracks) and a step's (116 MB for the IMM at 100k tracks, every step of a tracking
+// pipeline's scan by scan, malloc mapping the largest afresh each time). First-touching fresh memory costs page faults and the kernel zeroing each page:
 // ~0.2 ms per MB measured, a third of KalmanNet's backward, and more than the filter writing a
 // sequence's outputs (on a VM up to 5x, varying from call to call). A pooled tensor is an
 // ordinary tensor whose deleter hands its memory back here; the kKept largest idle buffers are
 // kept for the next call (release_memory frees them). On Linux they are asked for 2 MB pages:
 // fewer faults, and the tape's rows, a whole sequence apart, miss the TLB less.
 struct MemoryPool {
-  static constexpr size_t kKept = 24;  // a sequence's outputs (KalmanNet's 17, the IMM's 12), the tape and its deltas
+  static constexpr size_t kKept = 24;  // a call's outputs (KalmanNet's 17, the IMM's 12), the tape and its deltas
   static constexpr size_t kPooled = size_t(2) << 20;  // smaller blocks: the malloc heap reuses them
   std::mutex mutex;
   std::vector<std::pair<void*, size_t>> idle;  // (memory, bytes), at most kKept
@@ -213,7 +214,7 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
     Shape full = sequence ? Shape{kept ? steps : 0, n} : Shape{n};
     full.insert(full.end(), shape.begin(), shape.end());
     const auto typed = options.dtype(type == at::ScalarType::Undefined ? dtype : type);
-    out.push_back(sequence && kept ? pooled_empty(full, typed) : at::empty(full, typed));
+    out.push_back(kept ? pooled_empty(full, typed) : at::empty(full, typed));
     per_track.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
   };
   add({6}), add({6, 6}), add({6}), add({6, 6}), add({points, 4}), add({points, 4, 4}), add({points});

@@ -80,11 +80,16 @@ def test_filter_sequence_passes_opcheck_and_equals_the_step_loop(imm, carried, n
     assert [t.shape for t in empty] == [(0, *t.shape[1:]) for t in sequence]
 
 
-def test_large_sequence_outputs_reuse_freed_memory_and_never_share_a_live_one():
-    # A sequence's outputs of 2 MB and more come from a pool that keeps what the caller frees
+@pytest.mark.parametrize("call, tracks, steps, pooled_outputs", [
+    ("rollout", 3000, 30, 6),  # every output but the log-likelihood and the mask (under 2 MB)
+    ("step", 12000, 1, 2),     # the covariances; a tracking pipeline's scan by scan
+], ids=["sequence", "step"])
+def test_large_outputs_reuse_freed_memory_and_never_share_a_live_one(call, tracks, steps, pooled_outputs):
+    # The kernels' outputs of 2 MB and more come from a pool that keeps what the caller frees
     # for the next call (fresh pages' faults cost more than writing them).
-    seq = random_sequence(batch=3000, steps=30, n_points=1, dtype=torch.float64, seed=4)
-    other = random_sequence(batch=3000, steps=30, n_points=1, dtype=torch.float64, seed=5)
+    seq = random_sequence(batch=tracks, steps=steps, n_points=1, dtype=torch.float64, seed=4)
+    other = random_sequence(batch=tracks, steps=steps, n_points=1, dtype=torch.float64, seed=5)
+    run = (lambda kf, s: rollout(kf, s)) if call == "rollout" else (lambda kf, s: kf(s[:, 0].select(*keys.STEP_INPUT_KEYS)))
     kf = KalmanFilter()
 
     def pooled(td):  # (address, bytes) of each output's memory that the pool serves
@@ -93,17 +98,17 @@ def test_large_sequence_outputs_reuse_freed_memory_and_never_share_a_live_one():
 
     with torch.no_grad():
         native.release_memory()
-        first = rollout(kf, seq)
+        first = run(kf, seq)
         expected = first.clone()
-        torch.testing.assert_close(first, rollout(KalmanFilter(native=False), seq), rtol=1e-9, atol=1e-9)
-        second = rollout(kf, other)  # while the first's outputs live
-        assert len(pooled(first)) == 6 and len(pooled(second)) == 6
+        torch.testing.assert_close(first, run(KalmanFilter(native=False), seq), rtol=1e-9, atol=1e-9)
+        second = run(kf, other)  # while the first's outputs live
+        assert len(pooled(first)) == pooled_outputs and len(pooled(second)) == pooled_outputs
         for address, size in pooled(first):
             assert all(address + size <= a or a + s <= address for a, s in pooled(second))
         assert (first == expected).all()  # the second call wrote nowhere near them
         memory = pooled(first)
         del first
-        third = rollout(kf, seq)
+        third = run(kf, seq)
         assert pooled(third) == memory
         assert (third == expected).all()
         native.release_memory()
