@@ -84,15 +84,17 @@ at::ScalarType float_dtype(const Tensor& t, const char* op, const char* name) {
 // Large outputs' memory, reused across calls: KalmanNet's training tape (~160 MB in float32
 // for batch 256, T = 100, one point per step) and the kernels' outputs: a sequence's (GBs for
 // 100k tracks) and a step's (116 MB for the IMM at 100k tracks, every step of a tracking
-// pipeline's scan by scan, malloc mapping the largest afresh each time). First-touching fresh memory costs page faults and the kernel zeroing each page:
-// ~0.2 ms per MB measured, a third of KalmanNet's backward, and more than the filter writing a
-// sequence's outputs (on a VM up to 5x, varying from call to call). A pooled tensor is an
+// pipeline's scan by scan, malloc mapping the largest afresh each time). First-touching fresh
+// memory costs page faults and the kernel zeroing each page: ~0.2 ms per MB measured, a third
+// of KalmanNet's backward, and more than the filter writing a sequence's outputs (on a VM up
+// to 5x, varying from call to call). A pooled tensor is an
 // ordinary tensor whose deleter hands its memory back here; the kKept largest idle buffers are
 // kept for the next call (release_memory frees them). On Linux they are asked for 2 MB pages:
 // fewer faults, and the tape's rows, a whole sequence apart, miss the TLB less.
 struct MemoryPool {
   static constexpr size_t kKept = 24;  // a call's outputs (KalmanNet's 17, the IMM's 12), the tape and its deltas
-  static constexpr size_t kPooled = size_t(2) << 20;  // smaller blocks: the malloc heap reuses them
+  static constexpr size_t kHugePage = size_t(2) << 20;
+  static constexpr size_t kPooled = kHugePage;  // smaller blocks: the malloc heap reuses them
   std::mutex mutex;
   std::vector<std::pair<void*, size_t>> idle;  // (memory, bytes), at most kKept
 
@@ -114,9 +116,8 @@ struct MemoryPool {
         return buffer;
       }
     }
-    constexpr size_t huge = size_t(2) << 20;
-    const size_t rounded = (bytes + huge - 1) / huge * huge;
-    void* memory = std::aligned_alloc(huge, rounded);
+    const size_t rounded = (bytes + kHugePage - 1) / kHugePage * kHugePage;
+    void* memory = std::aligned_alloc(kHugePage, rounded);
     TORCH_CHECK(memory != nullptr, "kalmanbench: cannot allocate ", rounded >> 20, " MiB for a kernel's outputs");
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
     madvise(memory, rounded, MADV_HUGEPAGE);
@@ -209,12 +210,12 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
   const auto options = z.options();
   std::vector<Tensor> out;
   std::vector<int64_t> per_track;
+  auto kept = [&](size_t k) { return keep.empty() || keep[k]; };
   auto add = [&](const Shape& shape, at::ScalarType type = at::ScalarType::Undefined) {
-    const bool kept = keep.empty() || keep[out.size()];
-    Shape full = sequence ? Shape{kept ? steps : 0, n} : Shape{n};
+    Shape full = sequence ? Shape{kept(out.size()) ? steps : 0, n} : Shape{n};
     full.insert(full.end(), shape.begin(), shape.end());
     const auto typed = options.dtype(type == at::ScalarType::Undefined ? dtype : type);
-    out.push_back(kept ? pooled_empty(full, typed) : at::empty(full, typed));
+    out.push_back(kept(out.size()) ? pooled_empty(full, typed) : at::empty(full, typed));
     per_track.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
   };
   add({6}), add({6, 6}), add({6}), add({6, 6}), add({points, 4}), add({points, 4, 4}), add({points});
@@ -239,11 +240,11 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
   // The inputs' sizes per track and step (z, R, mask, dt, is_init), in bytes.
   const int64_t input_bytes[5] = {int64_t(points * 4 * item), int64_t(points * 16 * item), points, int64_t(item), 1};
   const Tensor* inputs[5] = {&z, &R, &mask, &dt, &is_init};
-  auto aligned = [](std::vector<char>& buffer, size_t bytes) {
+  auto round_up = [](auto bytes) { return (bytes + 63) / 64 * 64; };  // to a cache line
+  auto aligned = [&](std::vector<char>& buffer, size_t bytes) {
     buffer.resize(bytes + 63);
-    return reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(buffer.data()) + 63) / 64 * 64);
+    return reinterpret_cast<char*>(round_up(reinterpret_cast<uintptr_t>(buffer.data())));
   };
-  auto round_up = [](int64_t bytes) { return (bytes + 63) / 64 * 64; };
   auto run_tile = [&](int64_t index) {
     const int64_t first = index * tile, count = std::min(tile, n - first);
     const char* step_input[5];  // step t's slice of each input, for the tile's tracks
@@ -309,7 +310,7 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
       else single ? kb_kalman_step_float32(a) : kb_kalman_step_float64(a);
       if (sequence)
         for (int k = 0; k < outputs; ++k)
-          if (out[k].size(0) == steps) {
+          if (kept(k)) {
             const size_t size = size_of(k), track_bytes = size_t(per_track[k]) * size;
             kb_stream_copy(static_cast<char*>(out[k].data_ptr()) + size_t(t * n + first) * track_bytes, slice[k], size_t(count) * track_bytes);
           }
