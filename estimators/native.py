@@ -40,7 +40,9 @@ building process dies, so concurrent first builds (DDP ranks, test workers) buil
 killed build leaves nothing behind that blocks the next. A one-line notice says when it
 builds. Without a compiler, or if the build fails, everything takes the torch path with one
 warning. ``KALMANBENCH_NATIVE=0`` switches the kernels off for the process; ``native=False``
-on an estimator switches them off for that estimator.
+on an estimator switches them off for that estimator. ``KALMANBENCH_MARCH`` builds for a
+named instruction set instead of the CPU's own (another library in the cache);
+``KALMANBENCH_POISON=1`` fills the kernels' uninitialised memory with NaN (:func:`poison_memory`).
 
 Example:
     >>> from estimators import native
@@ -80,8 +82,13 @@ def thread_flags() -> list[str]:
 
 
 def machine_flags(machine: str | None = None) -> list[str]:
-    """Tuning for the building machine's own CPU (the library is built where it runs)."""
+    """Tuning for the building machine's own CPU (the library is built where it runs), or for
+    the instruction set ``$KALMANBENCH_MARCH`` names (``-march=`` on x86-64, e.g. ``x86-64-v3``
+    for AVX2 on a CPU that has AVX-512: the tests run at a narrower SIMD level that way)."""
     machine = (machine or platform.machine()).lower()
+    chosen = os.environ.get("KALMANBENCH_MARCH", "").strip()
+    if chosen:
+        return [f"-mcpu={chosen}" if machine in ("aarch64", "arm64") else f"-march={chosen}"]
     if machine in ("x86_64", "amd64"):
         return ["-march=native"]
     if machine in ("aarch64", "arm64"):
@@ -309,6 +316,17 @@ def release_memory() -> None:
     mapped instead of faulting fresh ones in."""
     if available():
         torch.ops.kalmanbench.release_memory()
+
+
+def poison_memory(on: bool = True) -> bool:
+    """Fill every uninitialised kernel output, the pool's memory and a sequence's scratch with
+    NaN bytes from now on (``on``), so that a kernel reading memory it did not write gives NaN
+    instead of a plausible number; returns the previous setting. Also set by
+    ``KALMANBENCH_POISON=1`` in the environment (the tests run with it). A debugging aid: it
+    costs a pass over every output."""
+    if not available():
+        return False
+    return bool(torch.ops.kalmanbench.poison_memory(bool(on)))
 
 
 def all_known(shape, device=None) -> Tensor:

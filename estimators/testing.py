@@ -163,3 +163,43 @@ def random_radar_sequence(
     z[..., 1] = wrap_angle(z[..., 1])
     mask = _point_mask(batch, steps, n_points, missed_probability, g)
     return _sequence(z, R, mask, dt, truth, dtype, {SENSOR_POSE: pose})
+
+
+FLOAT32_FLOOR = 256 * torch.finfo(torch.float32).eps  # relative to a result's largest magnitude
+
+
+def float32_error(value: torch.Tensor, truth: torch.Tensor, known: torch.Tensor | None = None) -> float:
+    """Largest error of ``value`` against a float64 ``truth``, relative to the truth's largest
+    magnitude, over the entries ``known`` (default: where the truth is finite)."""
+    value, truth = value.detach(), truth.detach()
+    known = torch.isfinite(truth) if known is None else known
+    if not known.any():
+        return 0.0
+    error = (value.double() - truth)[known].abs().max()
+    return float(error / truth[known].abs().max().clamp_min(torch.finfo(torch.float64).tiny))
+
+
+def assert_as_accurate_as(value: torch.Tensor, reference: torch.Tensor, truth: torch.Tensor, name: str = "") -> None:
+    """A fast path's result is as accurate as the torch reference's in the same dtype.
+
+    float64: equal to the truth (the float64 reference) up to float64 rounding. float32: its
+    error against the float64 ``truth`` is at most twice the float32 ``reference``'s, or a
+    floor of 256 float32 ulps of the result's scale where both sit at rounding level. A bound
+    on the float32 difference itself would depend on the CPU's summation order and SIMD
+    level; this one follows from float32's own error on the case at hand. Entries the truth
+    does not know (NaN) must be unknown in ``value`` too; in float32, those the reference does
+    not know (a float32 covariance can fail a definiteness check that float64 passes).
+
+    Example:
+        >>> truth = torch.tensor([1.0, 2.0], dtype=torch.float64)
+        >>> assert_as_accurate_as(truth.float(), truth.float(), truth)
+    """
+    label = f"{name}: " if name else ""
+    pattern = truth if value.dtype == torch.float64 else reference
+    assert torch.equal(torch.isfinite(value), torch.isfinite(pattern)), f"{label}non-finite where the reference is finite, or not"
+    if value.dtype == torch.float64:
+        torch.testing.assert_close(value, truth, rtol=1e-8, atol=1e-10, equal_nan=True, msg=lambda m: f"{label}{m}")
+        return
+    known = torch.isfinite(truth) & torch.isfinite(reference)
+    error, bound = float32_error(value, truth, known), max(FLOAT32_FLOOR, 2 * float32_error(reference, truth, known))
+    assert error <= bound, f"{label}float32 error {error:.3g} of the result's scale, the reference's bound {bound:.3g}"

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+# Every kernel output and scratch the tests' kernels see starts as NaN bytes: a kernel that
+# reads memory it did not write fails the comparison with the torch reference at once,
+# whatever ran before it in the process (the CLI tests' subprocesses inherit it).
+os.environ.setdefault("KALMANBENCH_POISON", "1")
 
 from datamodules.convert import convert_dataset
 from datamodules.simulate import simulate_dataset

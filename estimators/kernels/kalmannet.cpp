@@ -318,5 +318,6 @@ template <typename S> void run_kalmannet(const KbKalmanNet& a) {
 
 }  // namespace
 
+int64_t kb_kalmannet_lanes(bool double_precision) { return double_precision ? lanes<double>() : lanes<float>(); }
 void kb_kalmannet_float32(const KbKalmanNet& a) { run_kalmannet<float>(a); }
 void kb_kalmannet_float64(const KbKalmanNet& a) { run_kalmannet<double>(a); }

@@ -141,6 +141,9 @@ struct KbKalmanNet {
   void* grad_fc2[4];
 };
 
+// The tracks of one SIMD block as built (one vector of float32 or float64 lanes): the tape pads
+// each (step, point) to whole blocks of them, so that every column is written by a block.
+int64_t kb_kalmannet_lanes(bool double_precision);
 void kb_kalmannet_float32(const KbKalmanNet& a);
 void kb_kalmannet_float64(const KbKalmanNet& a);
 void kb_kalmannet_backward_float32(const KbKalmanNet& a);

@@ -13,6 +13,7 @@
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
 //   kalmanbench::release_memory    frees the idle memory kept for large outputs (the pool)
+//   kalmanbench::poison_memory     fills every uninitialised output and scratch with NaN (a debugging switch)
 //   kalmanbench::tape_shape        the training tape's shape
 //   kalmanbench::parallel_threads  how many threads the kernels' parallel loop uses (a check)
 
@@ -27,6 +28,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdlib>
 #include <cstring>
 #include <functional>
@@ -138,13 +140,38 @@ struct MemoryPool {
   }
 };
 
+// A debugging switch for reads of memory no kernel wrote (KALMANBENCH_POISON=1 in the
+// environment, or kalmanbench::poison_memory): every uninitialised output, the pool's memory
+// and a sequence's scratch are filled with 0xFF bytes before a kernel writes them (NaN in
+// float32 and float64, 0xFF in a flag), so that a read before a write shows up as a NaN where
+// the torch reference has a number. Off, memory comes as the allocator or the pool hands it over.
+std::atomic<bool>& poison() {
+  static std::atomic<bool> on{[] {
+    const char* value = std::getenv("KALMANBENCH_POISON");
+    return value != nullptr && std::string(value) != "" && std::string(value) != "0";
+  }()};
+  return on;
+}
+
+void poison_bytes(void* memory, size_t bytes) {
+  if (poison().load(std::memory_order_relaxed)) std::memset(memory, 0xFF, bytes);
+}
+
+bool poison_memory(bool on) { return poison().exchange(on); }
+
 // An uninitialised tensor, its memory from the pool where it is large enough to matter.
 Tensor pooled_empty(const Shape& shape, const at::TensorOptions& options) {
   const size_t bytes = size_t(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>())) *
                        c10::elementSize(c10::typeMetaToScalarType(options.dtype()));
-  if (bytes < MemoryPool::kPooled) return at::empty(shape, options);
-  const auto [memory, held] = MemoryPool::get().take(bytes);
-  return at::from_blob(memory, shape, [held = held](void* p) { MemoryPool::get().give(p, held); }, options);
+  Tensor out;
+  if (bytes < MemoryPool::kPooled) {
+    out = at::empty(shape, options);
+  } else {
+    const auto [memory, held] = MemoryPool::get().take(bytes);
+    out = at::from_blob(memory, shape, [held = held](void* p) { MemoryPool::get().give(p, held); }, options);
+  }
+  if (bytes > 0) poison_bytes(out.data_ptr(), bytes);
+  return out;
 }
 
 // ---- filter_step, filter_sequence ----
@@ -215,7 +242,7 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
     Shape full = sequence ? Shape{kept(out.size()) ? steps : 0, n} : Shape{n};
     full.insert(full.end(), shape.begin(), shape.end());
     const auto typed = options.dtype(type == at::ScalarType::Undefined ? dtype : type);
-    out.push_back(kept(out.size()) ? pooled_empty(full, typed) : at::empty(full, typed));
+    out.push_back(pooled_empty(full, typed));
     per_track.push_back(std::accumulate(shape.begin(), shape.end(), int64_t(1), std::multiplies<int64_t>()));
   };
   add({6}), add({6, 6}), add({6}), add({6, 6}), add({points, 4}), add({points, 4, 4}), add({points});
@@ -241,9 +268,11 @@ std::vector<Tensor> filter(const char* op, bool sequence, const std::vector<bool
   const int64_t input_bytes[5] = {int64_t(points * 4 * item), int64_t(points * 16 * item), points, int64_t(item), 1};
   const Tensor* inputs[5] = {&z, &R, &mask, &dt, &is_init};
   auto round_up = [](auto bytes) { return (bytes + 63) / 64 * 64; };  // to a cache line
-  auto aligned = [&](std::vector<char>& buffer, size_t bytes) {
+  auto aligned = [&](std::vector<char>& buffer, size_t bytes) {  // thread-local: holds an earlier call's bytes
     buffer.resize(bytes + 63);
-    return reinterpret_cast<char*>(round_up(reinterpret_cast<uintptr_t>(buffer.data())));
+    char* start = reinterpret_cast<char*>(round_up(reinterpret_cast<uintptr_t>(buffer.data())));
+    poison_bytes(start, bytes);
+    return start;
   };
   auto run_tile = [&](int64_t index) {
     const int64_t first = index * tile, count = std::min(tile, n - first);
@@ -374,9 +403,13 @@ std::vector<int64_t> tape_offsets(int64_t in_mult) {
   return offsets;
 }
 
-// Tracks padded to whole blocks of one AVX-512 register (a multiple of the narrower vectors).
+// Tracks padded to whole blocks of the kernels' own vectors. Every column of the tape then
+// belongs to one block, which writes all its lanes (zero in the padding), so the weight
+// gradients' products over all columns never read memory no kernel wrote. (Padding to a
+// wider vector than the build's left columns unwritten: on a CPU without AVX-512 they held
+// whatever a previous call left in the pooled memory, and the gradients went non-finite.)
 int64_t padded_tracks(int64_t n, at::ScalarType dtype) {
-  const int64_t lanes = 64 / (dtype == at::kFloat ? 4 : 8);
+  const int64_t lanes = kb_kalmannet_lanes(dtype == at::kDouble);
   return (n + lanes - 1) / lanes * lanes;
 }
 
@@ -509,9 +542,9 @@ std::vector<Tensor> imm_recursion(const Tensor& transition, const Tensor& initia
   const auto [n, steps, r, carry] = check_recursion("imm_recursion", a, transition, initial_probabilities, z, R, valid, is_init,
                                                     init_state, init_cov, F, Q, carry_prob, carry_state, carry_cov);
   const auto options = z.options();
-  std::vector<Tensor> out = {at::empty({n, steps, r}, options), at::empty({n, steps, r, 6}, options),
-                             at::empty({n, steps, r, 6, 6}, options), at::empty({n, steps, r}, options),
-                             at::empty({n, steps, r, 6}, options), at::empty({n, steps, r, 6, 6}, options)};
+  std::vector<Tensor> out = {pooled_empty({n, steps, r}, options), pooled_empty({n, steps, r, 6}, options),
+                             pooled_empty({n, steps, r, 6, 6}, options), pooled_empty({n, steps, r}, options),
+                             pooled_empty({n, steps, r, 6}, options), pooled_empty({n, steps, r, 6, 6}, options)};
   Tensor failed = at::zeros({a.parts}, options.dtype(at::kLong));
   a.c_bar = out[0].data_ptr<double>(), a.prior_state = out[1].data_ptr<double>(), a.prior_cov = out[2].data_ptr<double>();
   a.prob = out[3].data_ptr<double>(), a.state = out[4].data_ptr<double>(), a.cov = out[5].data_ptr<double>();
@@ -642,8 +675,8 @@ std::vector<Tensor> kalmannet_backward(at::TensorList weights, const std::option
     }
   }
   std::vector<Tensor> grads(kWeights);
-  for (int i : {kFc2HiddenW, kFc2HiddenB, kFc2OutB}) grads[i] = at::empty(weights[i].sizes(), z.options());
-  Tensor out_weight = at::empty({weights[kFc2OutWT].size(1), weights[kFc2OutWT].size(0)}, z.options());  // torch's layout
+  for (int i : {kFc2HiddenW, kFc2HiddenB, kFc2OutB}) grads[i] = pooled_empty(weights[i].sizes().vec(), z.options());
+  Tensor out_weight = pooled_empty({weights[kFc2OutWT].size(1), weights[kFc2OutWT].size(0)}, z.options());  // torch's layout
   a.grad_fc2[0] = grads[kFc2HiddenW].data_ptr(), a.grad_fc2[1] = grads[kFc2HiddenB].data_ptr();
   a.grad_fc2[2] = out_weight.data_ptr(), a.grad_fc2[3] = grads[kFc2OutB].data_ptr();
   if (n == 0 || steps == 0) {
@@ -724,6 +757,7 @@ TORCH_LIBRARY(kalmanbench, m) {
       "Tensor is_init, Tensor init_state, Tensor init_cov, Tensor F, Tensor Q, Tensor? carry_prob, Tensor? carry_state, "
       "Tensor? carry_cov, Tensor[] outputs, Tensor?[] grads) -> Tensor[]");
   m.def("release_memory() -> ()", &release_memory);
+  m.def("poison_memory(bool on) -> bool", &poison_memory);
   m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);
   m.def("parallel_threads(int parts) -> int", &parallel_threads);
 }

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, dense, keys,
                         rollout, scan)
 from estimators.linalg import Unfactorable
-from estimators.testing import random_sequence
+from estimators.testing import assert_as_accurate_as, random_sequence
 
 
 def _imm(native: bool = True) -> IMM:
@@ -88,8 +88,9 @@ def test_scan_equals_the_sequential_filter_in_float32():
     seq = random_sequence(batch=16, steps=100, n_points=4, dtype=torch.float32, seed=21)
     fast, reference = _kf(native=False).float(), _reference(_kf().float())
     outputs = [rollout(model, seq) for model in (fast, reference)]
+    truth = rollout(_reference(_kf().double()), seq.apply(lambda t: t.double() if t.is_floating_point() else t))
     for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD):
-        torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-3, atol=1e-3, msg=str(key))
+        assert_as_accurate_as(outputs[0][key], outputs[1][key], truth[key], str(key))
 
 
 def _oracle() -> OracleFilter:
@@ -256,6 +257,12 @@ def test_a_float32_track_repaired_in_float64_leaves_the_gradients_finite():
             out = rollout(imm, cast, out_keys=[keys.POSTERIOR_STATE])
             gradients.append(torch.autograd.grad(out[keys.POSTERIOR_STATE][..., :2].square().sum(),
                                                  [p for p in imm.parameters() if p.requires_grad]))
+        # The float32 forward on this window is off by 7e-6 of its scale (about 60 ulps); its
+        # gradients pass through the nearly singular update the repair mends, which amplifies
+        # that: measured 0.6e-3 to 2.8e-3 of each gradient's norm at ATen's default, AVX2 and
+        # AVX-512 levels (the summation order differs). Per entry, small entries carry the same
+        # absolute error, so the bound is on the norm: 1e-2 (3.5x the worst level) still fails a
+        # gradient wrong by a percent, let alone NaN.
         for single, double in zip(*gradients):
             assert torch.isfinite(single).all()
-            torch.testing.assert_close(single.double(), double, rtol=1e-3, atol=1e-3)
+            assert (single.double() - double).norm() <= 1e-2 * double.norm()

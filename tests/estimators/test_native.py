@@ -12,7 +12,7 @@ from estimators import (
     native, native_kalmannet, rollout,
 )
 from estimators.linalg import is_positive_definite
-from estimators.testing import random_sequence
+from estimators.testing import assert_as_accurate_as, random_sequence
 
 ESTIMATORS = {
     "KalmanFilter-CA": lambda **kw: KalmanFilter(**kw),
@@ -23,7 +23,6 @@ ESTIMATORS = {
                                   transition=[[0.8, 0.15, 0.05], [0.1, 0.7, 0.2], [0.0, 0.3, 0.7]],
                                   initial_probabilities=[0.5, 0.0, 0.5], **kw),
 }
-TOLERANCE = {torch.float64: dict(rtol=1e-9, atol=1e-9), torch.float32: dict(rtol=2e-3, atol=2e-3)}
 
 
 # Without a C++ compiler there is no kernel and the torch path serves (with a warning).
@@ -48,10 +47,21 @@ def test_native_equals_torch_on_every_output(name, dtype):
     with torch.no_grad():
         reference = rollout(ESTIMATORS[name](native=False).to(dtype), seq)
         fused = rollout(ESTIMATORS[name](native=True).to(dtype), seq)
+        truth = rollout(ESTIMATORS[name](native=False).double(), _double(seq))
+    _assert_same_outputs(fused, reference, truth)
+
+
+def _double(seq):
+    return seq.apply(lambda t: t.double() if t.is_floating_point() else t)
+
+
+def _assert_same_outputs(fused, reference, truth):
+    """Every output: float64 equal to the reference; float32 as accurate as the float32 reference
+    against the float64 one (a bound that follows from float32's error, on any CPU)."""
     assert set(fused.keys(True, True)) == set(reference.keys(True, True))
     for key in reference.keys(True, True):
         if reference[key].is_floating_point():
-            torch.testing.assert_close(fused[key], reference[key], **TOLERANCE[dtype], msg=lambda m: f"{key}: {m}")
+            assert_as_accurate_as(fused[key], reference[key], truth[key], str(key))
         else:
             assert torch.equal(fused[key], reference[key]), key
 
@@ -226,35 +236,26 @@ def _kalmannet(dtype, **kwargs) -> KalmanNet:
     return KalmanNet(zero_initial_gain=False, state_scale=[2.0, 2.0, 1.0, 1.0, 0.5, 0.5], **kwargs).to(dtype)
 
 
-def _assert_same_outputs(fused, reference, dtype):
-    assert set(fused.keys(True, True)) == set(reference.keys(True, True))
-    for key in reference.keys(True, True):
-        if reference[key].is_floating_point():
-            torch.testing.assert_close(fused[key], reference[key], **TOLERANCE[dtype], equal_nan=True, msg=lambda m: f"{key}: {m}")
-        else:
-            assert torch.equal(fused[key], reference[key]), key
-
-
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
 @pytest.mark.parametrize("path", ["run_sequence", "step-by-step", "carried-state", "no-covariances"])
 def test_kalmannet_kernel_equals_torch_on_every_output(path, dtype, kalmannet_spy):
     """2-D batch, 3 points per step with masked ones, missed steps, resets mid-sequence."""
     seq = _sequence(dtype)
-    fused, reference = _kalmannet(dtype), _kalmannet(dtype, native=False)
-    with torch.no_grad():
+    def run(model, seq):
         if path == "run_sequence":
-            outputs = [model.run_sequence(seq) for model in (fused, reference)]
-        elif path == "step-by-step":  # forward, one scan at a time
-            outputs = [Estimator.run_sequence(model, seq) for model in (fused, reference)]
-        elif path == "no-covariances":
-            outputs = [model.run_sequence(seq, covariances=False) for model in (fused, reference)]
-        else:  # truncated windows: the second continues from the first's last state
-            outputs = []
-            for model in (fused, reference):
-                first = model.run_sequence(seq[..., :10])
-                outputs.append(torch.cat([first, model.run_sequence(seq[..., 10:], state=first[..., -1])], -1))
+            return model.run_sequence(seq)
+        if path == "step-by-step":  # forward, one scan at a time
+            return Estimator.run_sequence(model, seq)
+        if path == "no-covariances":
+            return model.run_sequence(seq, covariances=False)
+        first = model.run_sequence(seq[..., :10])  # truncated windows: the second continues from the first's last state
+        return torch.cat([first, model.run_sequence(seq[..., 10:], state=first[..., -1])], -1)
+
+    with torch.no_grad():
+        fused, reference = run(_kalmannet(dtype), seq), run(_kalmannet(dtype, native=False), seq)
+        truth = run(_kalmannet(torch.float64, native=False), _double(seq))
     assert kalmannet_spy, "the kernel did not run"
-    _assert_same_outputs(*outputs, dtype)
+    _assert_same_outputs(fused, reference, truth)
 
 
 def _constant_gain_kalmannet(gain, native=True) -> KalmanNet:
@@ -279,7 +280,7 @@ def test_kalmannet_kernel_implied_covariance_edge_cases_equal_torch(observed_gai
         fused = _constant_gain_kalmannet(gain).run_sequence(seq)
         reference = _constant_gain_kalmannet(gain, native=False).run_sequence(seq)
     assert len(kalmannet_spy) == 1
-    _assert_same_outputs(fused, reference, torch.float64)
+    _assert_same_outputs(fused, reference, reference)
     updated = seq[keys.MEASUREMENT_MASK] & ~seq[keys.IS_INIT]
     assert not fused[keys.KALMANNET_INNOVATION_VALID][updated].all(), "the case should make S invalid somewhere"
 

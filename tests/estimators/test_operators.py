@@ -225,10 +225,17 @@ def test_kernels_cross_compile_for_aarch64(source, tmp_path):
     assert not machine or "aarch64" in machine or "ARM" in machine
 
 
-def test_machine_flags_are_per_platform():
+def test_machine_flags_are_per_platform(monkeypatch):
+    monkeypatch.delenv("KALMANBENCH_MARCH", raising=False)
     assert native.machine_flags("x86_64") == ["-march=native"]
     assert native.machine_flags("aarch64") == native.machine_flags("arm64") == ["-mcpu=native"]
     assert native.machine_flags("riscv64") == []
+    # A named instruction set instead of the CPU's own (CI's narrower SIMD level), in another cached library.
+    default_name = native.build_target()[0]
+    monkeypatch.setenv("KALMANBENCH_MARCH", "x86-64-v3")
+    assert native.machine_flags("x86_64") == ["-march=x86-64-v3"]
+    assert native.machine_flags("aarch64") == ["-mcpu=x86-64-v3"]
+    assert native.build_target()[0] != default_name
 
 
 def test_kernels_run_on_torchs_threads():
