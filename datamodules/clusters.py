@@ -180,6 +180,13 @@ def as_tensordict(columns: dict[str, np.ndarray], batch_size: tuple[int, int], d
     return TensorDict(fields, batch_size=list(batch_size))
 
 
+def check_count(name: str, value, minimum: int, what: str) -> int:
+    """``value`` if it is an integer >= ``minimum``, else a ValueError naming the argument."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: {value!r}, expected an integer >= {minimum} ({what})")
+    return int(value)
+
+
 def _already_batched(batch: TensorDict) -> TensorDict:
     """DataLoader collate for datasets that yield whole batches (the default would unpack them)."""
     return batch
@@ -218,6 +225,10 @@ class ClusterWindows(IterableDataset):
                  dtype: torch.dtype = torch.float32, n_windows: int | None = None, num_workers: int = 0,
                  measurement: str = "cartesian") -> None:
         super().__init__()
+        check_count("window", window, 1, "K, steps per window")
+        check_count("batch_size", batch_size, 1, "windows per batch")
+        check_count("shuffle_buffer", shuffle_buffer, 1, "windows held for shuffling")
+        check_count("num_workers", num_workers, 0, "DataLoader worker processes")
         self.columns, self.measurement = columns_for(measurement), measurement
         self.n_windows, self.num_workers = n_windows, num_workers
         self.root, self.split, self.window, self.batch_size = root, split, window, batch_size
@@ -366,8 +377,15 @@ class RadarClusterDataModule(L.LightningDataModule):
         self.measurement = measurement
         if precision not in ("float32", "float64"):
             raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
-        if batch_size < 1:
-            raise ValueError(f"batch_size: {batch_size}, expected >= 1")
+        check_count("batch_size", batch_size, 1, "windows per batch")
+        check_count("num_workers", num_workers, 0, "DataLoader worker processes; 0 loads in the main process")
+        check_count("shuffle_buffer", shuffle_buffer, 1, "windows held for shuffling the training split")
+        check_count("convert_workers", convert_workers, 1, "processes for the conversion")
+        for name, split in (("train_split", train_split), ("val_split", val_split), ("predict_split", predict_split)):
+            if not isinstance(split, str) or not split:
+                raise ValueError(f"{name}: {split!r}, expected a split name such as 'train' or 'validation'")
+        if test_splits is not None and (isinstance(test_splits, str) or not all(isinstance(s, str) and s for s in test_splits)):
+            raise ValueError(f"test_splits: {test_splits!r}, expected a list of split names such as ['validation', 'eight']")
         self.path, self.batch_size, self.num_workers = str(path), batch_size, num_workers
         self.shuffle_buffer, self.seed, self.generate, self.preset = shuffle_buffer, seed, generate, preset
         self.raw_path = raw_path or f"{str(path).rstrip('/')}-raw"

@@ -2,9 +2,16 @@
 
 Per sequence (in parallel over sequences, one sequence in memory per worker):
 
-1. read and validate it (:mod:`datamodules.radarscenes`); NaN rows are counted;
+1. read and validate it (:mod:`datamodules.radarscenes`); NaN rows are counted; every
+   value used is checked against its physical bounds (:data:`RADAR_CHECKS`,
+   :data:`ODOMETRY_CHECKS`, :data:`GROUND_TRUTH_CHECKS`; bounds in
+   :mod:`datamodules.layout`): an implausible detection, and every detection of a scan
+   whose odometry is non-finite or implausible, is dropped and counted (``implausible``,
+   ``bad_odometry``) with a warning naming the first; bad ground truth is an error;
 2. keep detections labelled CAR, LARGE_VEHICLE, TRUCK or BUS that carry a track_id;
 3. a cluster = one track in one scan (scene); sort by track, scan, compensated Doppler;
+   clusters that look like two objects sharing a track_id (:data:`SUSPECT_REASONS`) are
+   counted and warned about, not changed;
 4. per cluster: the b-point selection and the robust Doppler velocity fit with its
    covariance (:mod:`datamodules.selection`); the step's fused measurement (mean of the
    raw points, the fitted velocity) and its covariance: polar sensor noise, the contour
@@ -21,7 +28,8 @@ Per sequence (in parallel over sequences, one sequence in memory per worker):
 Each sequence becomes ``<dst>/<split>/<sequence>.parquet``, written under a temporary
 name and renamed; its counts and the conversion parameters ride in the file's metadata,
 so a finished file is self-describing and a rerun skips it. ``manifest.json`` is written
-(also atomically) once every sequence is done.
+(also atomically) once every sequence is done. A conversion holds ``<dst>/.convert.lock``
+(:data:`LOCK_NAME`) throughout: a second one into the same folder is an error.
 
 Example:
     >>> import tempfile
@@ -46,7 +54,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from datamodules import geometry, layout, schema
+from datamodules import files, geometry, layout, schema
 from datamodules.layout import RadarNoise
 from datamodules.radarscenes import RadarScenes, RadarScenesFormatError
 from datamodules.selection import MAX_POINTS, doppler_velocity, select_points
@@ -55,7 +63,45 @@ WINDOW_ID_STRIDE = 1 << 24  # window_id = sequence_index * stride + window numbe
 _READ_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated", "x_cc", "y_cc",
                 "x_seq", "y_seq", "track_id", "label_id")
 CENTROID_SPLITS = ("train", "validation")  # the splits that targets="centroid" applies to
-DROP_REASONS = ("nan", "not_in_scene", "static", "other_label", "vehicle_without_track", "short_track_or_tail")
+# Why a radar row is not kept, in the order the reasons are tried (each row counts once):
+# nan: a non-finite value in a field read (the reader skips those rows); not_in_scene: no
+# scene's radar_indices covers it; implausible: a value outside its physical bounds
+# (RADAR_CHECKS); bad_odometry: its scan's odometry row is non-finite or implausible
+# (ODOMETRY_CHECKS), so the scan cannot be placed; then the label and track reasons.
+DROP_REASONS = ("nan", "not_in_scene", "implausible", "bad_odometry", "static", "other_label", "vehicle_without_track",
+                "short_track_or_tail")
+# Clusters (one track_id in one scan) that look like two objects sharing a track_id; counted
+# in the manifest (clusters.suspect) and warned about, kept unchanged.
+SUSPECT_REASONS = ("mixed_labels", "spread")
+LOCK_NAME = ".convert.lock"  # in DST while a conversion runs (an OS lock: a killed run leaves none held)
+
+
+def _within(bound: float):
+    return lambda v: np.abs(v) < bound
+
+
+_COORDINATE = (_within(layout.MAX_COORDINATE_M), f"finite, |value| < {layout.MAX_COORDINATE_M:g} m")
+# field -> (test of the values, what was expected): every value the conversion uses must pass
+# (NaN and inf fail every test). Bounds: datamodules.layout.
+RADAR_CHECKS = {
+    "range_sc": (lambda v: (v > 0) & (v < layout.MAX_RANGE_M), f"finite, 0 < range_sc < {layout.MAX_RANGE_M:g} m"),
+    "azimuth_sc": (lambda v: np.abs(v) <= layout.MAX_AZIMUTH_RAD, "finite, |azimuth_sc| <= pi rad"),
+    "vr_compensated": (_within(layout.MAX_SPEED_M_S), f"finite, |vr_compensated| < {layout.MAX_SPEED_M_S:g} m/s"),
+    "x_cc": _COORDINATE, "y_cc": _COORDINATE, "x_seq": _COORDINATE, "y_seq": _COORDINATE,
+}
+ODOMETRY_CHECKS = {
+    "x_seq": _COORDINATE, "y_seq": _COORDINATE,
+    "yaw_seq": (_within(layout.MAX_YAW_RAD), f"finite, |yaw_seq| < {layout.MAX_YAW_RAD:g} rad"),
+    "vx": (_within(layout.MAX_SPEED_M_S), f"finite, |vx| < {layout.MAX_SPEED_M_S:g} m/s"),
+    "yaw_rate": (_within(layout.MAX_YAW_RATE_RAD_S), f"finite, |yaw_rate| < {layout.MAX_YAW_RATE_RAD_S:g} rad/s"),
+}
+_SPEED = (_within(layout.MAX_SPEED_M_S), f"finite, |value| < {layout.MAX_SPEED_M_S:g} m/s")
+_ACCELERATION = (_within(layout.MAX_ACCELERATION_M_S2), f"finite, |value| < {layout.MAX_ACCELERATION_M_S2:g} m/s^2")
+GROUND_TRUTH_CHECKS = {"x": _COORDINATE, "y": _COORDINATE, "vx": _SPEED, "vy": _SPEED, "ax": _ACCELERATION,
+                       "ay": _ACCELERATION}
+# Columns that must be finite on every real step of a written file (padded steps carry NaN ego fields).
+_FINITE_COLUMNS = ("z", "R", "detection_z", "detection_R", "sensor_pose", "target_state", "target_range", "dt", "ego_x",
+                   "ego_y", "ego_yaw", "ego_speed", "ego_yaw_rate")
 
 
 @dataclass(frozen=True)
@@ -140,12 +186,17 @@ class ConvertOptions:
 
 
 def split_of(category: str) -> str:
-    """The Parquet split of a sequences.json category (train, validation, eight, follow, ...)."""
+    """The Parquet split of a sequences.json category (one of layout.SEQUENCE_CATEGORIES: its own name)."""
     return "".join(ch if ch.isalnum() or ch in "_-" else "_" for ch in category) or "unknown"
 
 
 def _ground_truth(path, frame_tracks: np.ndarray):
-    """Ground-truth rows of the given tracks, sorted by (track code, timestamp)."""
+    """Ground-truth rows of the given tracks, sorted by (track code, timestamp).
+
+    Raises:
+        RadarScenesFormatError: naming the file, field and row of a value of those tracks
+            that fails :data:`GROUND_TRUTH_CHECKS` (non-finite or implausible).
+    """
     table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"],
                           read_dictionary=["track_id"])
     tracks = table.column("track_id").combine_chunks()
@@ -160,6 +211,11 @@ def _ground_truth(path, frame_tracks: np.ndarray):
     cols = {k: table.column(k).to_numpy() for k in ("timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre")}
     cols = {k: v[known] for k, v in cols.items()}
     code = code[known]
+    for key, (test, expected) in GROUND_TRUTH_CHECKS.items():
+        ok = test(cols[key])
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            raise RadarScenesFormatError(path, key, expected, f"row {int(np.flatnonzero(known)[i])}: {float(cols[key][i]):g}")
     order = np.lexsort((cols["timestamp"], code))
     return code[order], {k: v[order] for k, v in cols.items()}
 
@@ -187,6 +243,108 @@ def _interpolate_truth(gt_code, gt, step_code, step_time):
     return state, manoeuvre, found
 
 
+def _first_failure(values: np.ndarray, ok: np.ndarray, rows=None):
+    """``(row, value)`` of the first failing entry (``rows``: the entries' row numbers)."""
+    i = int(np.flatnonzero(~ok)[0])
+    return (int(i if rows is None else rows[i]), float(values[i]))
+
+
+def _check_inputs(dataset: RadarScenes, seq, name: str) -> tuple[np.ndarray, dict, list[str]]:
+    """Which of the sequence's (finite, scened) radar rows the conversion may use.
+
+    A row fails if a value of it fails :data:`RADAR_CHECKS` or its sensor_id has no
+    mounting (``implausible``), or if its scan's odometry row fails :data:`ODOMETRY_CHECKS`
+    (``bad_odometry``: every detection of that scan, whatever its label, since the scan
+    cannot be placed). Returns ``(usable, counts, notes)``: the mask over the rows, the two
+    counts, and one line per reason naming the file, field, row and value of the first.
+    """
+    radar, h5_path = seq.radar, seq.path / layout.RADAR_H5
+    usable = np.ones(len(radar["timestamp"]), bool)
+    failed, first = {}, None
+    checks = dict(RADAR_CHECKS)
+    known_sensors = np.array(sorted(dataset.mountings), dtype=np.int64)
+    checks["sensor_id"] = (lambda v: np.isin(v.astype(np.int64), known_sensors),
+                           f"a sensor id with a mounting ({known_sensors.tolist()})")
+    for key, (test, expected) in checks.items():
+        if key not in radar:
+            continue
+        ok = test(radar[key])
+        if ok.all():
+            continue
+        failed[key] = int((~ok).sum())
+        position, value = _first_failure(radar[key], ok)
+        if first is None or seq.file_row(position) < first[0]:
+            first = (seq.file_row(position), key, value, expected)
+        usable &= ok
+    notes = []
+    implausible = int((~usable).sum())
+    if implausible:
+        row, key, value, expected = first
+        notes.append(f"{name}: {implausible} radar detections dropped as implausible "
+                     f"({', '.join(f'{k}: {v}' for k, v in failed.items())}); first: {h5_path} field "
+                     f"'radar_data/{key}' row {row} = {value:g}, expected {expected}")
+    odometry, used = seq.odometry, seq.scenes.odometry_index
+    scan_ok = np.ones(len(used), bool)
+    first = None
+    for key, (test, expected) in ODOMETRY_CHECKS.items():
+        ok = test(odometry[key][used])
+        if ok.all():
+            continue
+        row, value = _first_failure(odometry[key][used], ok, used)
+        if first is None or row < first[0]:
+            first = (row, key, value, expected)
+        scan_ok &= ok
+    row_ok = scan_ok[seq.row_scene]
+    bad_odometry = int((usable & ~row_ok).sum())
+    if bad_odometry:  # a bad row that no detection needs changes nothing
+        row, key, value, expected = first
+        notes.append(f"{name}: {bad_odometry} radar detections of {int((~scan_ok).sum())} scans dropped for their "
+                     f"odometry; first: {h5_path} field 'odometry/{key}' row {row} = {value:g}, expected {expected}")
+    return usable & row_ok, {"implausible": implausible, "bad_odometry": bad_odometry}, notes
+
+
+def _suspect_clusters(seq, track_names, usable_tracked, starts, c_track, c_scene, px, py, name) -> tuple[dict, list[str]]:
+    """Clusters that look like two objects sharing a track_id (see :data:`SUSPECT_REASONS`).
+
+    ``mixed_labels``: the track_id's detections in that scan (of any label) carry more than
+    one label_id; ``spread``: the cluster's detections spread wider (the diagonal of their
+    bounding box) than :data:`~datamodules.layout.MAX_CLUSTER_SPREAD_M`.
+    """
+    n_clusters = len(starts)
+    counts = {reason: 0 for reason in SUSPECT_REASONS}
+    if n_clusters == 0:
+        return counts, []
+    n_scenes = len(seq.scenes) + 1
+    rows = np.flatnonzero(usable_tracked)
+    names, code = np.unique(seq.radar["track_id"][rows], return_inverse=True)
+    key = code.astype(np.int64) * n_scenes + seq.row_scene[rows]
+    order = np.argsort(key, kind="stable")
+    key, label = key[order], seq.radar["label_id"][rows][order]
+    first_of = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    mixed_keys = key[first_of][np.minimum.reduceat(label, first_of) != np.maximum.reduceat(label, first_of)]
+    cluster_key = np.searchsorted(names, track_names[c_track]).astype(np.int64) * n_scenes + c_scene
+    mixed = np.isin(cluster_key, mixed_keys)
+    spread = np.hypot(np.maximum.reduceat(px, starts) - np.minimum.reduceat(px, starts),
+                      np.maximum.reduceat(py, starts) - np.minimum.reduceat(py, starts))
+    wide = spread > layout.MAX_CLUSTER_SPREAD_M
+    counts = {"mixed_labels": int(mixed.sum()), "spread": int(wide.sum())}
+    notes = []
+    if mixed.any():
+        i = int(np.flatnonzero(mixed)[0])
+        in_scan = key == cluster_key[i]
+        notes.append(f"{name}: {counts['mixed_labels']} clusters whose track_id carries detections of more than one "
+                     f"label_id in one scan (first: track_id {track_names[c_track[i]].decode(errors='replace')!r} at "
+                     f"timestamp {int(seq.scenes.timestamp[c_scene[i]])}, label_ids {sorted(set(label[in_scan].tolist()))}): "
+                     "two objects sharing a track_id? kept unchanged")
+    if wide.any():
+        i = int(np.flatnonzero(wide)[0])
+        notes.append(f"{name}: {counts['spread']} clusters spread wider than {layout.MAX_CLUSTER_SPREAD_M:g} m (first: "
+                     f"track_id {track_names[c_track[i]].decode(errors='replace')!r} at timestamp "
+                     f"{int(seq.scenes.timestamp[c_scene[i]])}, {spread[i]:.1f} m): two objects sharing a track_id? "
+                     "kept unchanged")
+    return counts, notes
+
+
 def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, options: ConvertOptions):
     """Convert one sequence into a table of windows and its counts.
 
@@ -199,16 +357,17 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     seq = dataset.read_sequence(name, fields=_READ_FIELDS, float_dtype=np.float32)
     radar = seq.radar
     split = split_of(seq.category)
+    usable, checked, notes = _check_inputs(dataset, seq, name)
     label, track = radar["label_id"], radar["track_id"]
     vehicle = np.isin(label, np.array(options.labels, dtype=label.dtype))
     has_track = track != b""
     dropped = {
-        "nan": seq.nan_rows, "not_in_scene": seq.unscened_rows,
-        "static": int((label == int(layout.Label.STATIC)).sum()),
-        "other_label": int((~vehicle & (label != int(layout.Label.STATIC))).sum()),
-        "vehicle_without_track": int((vehicle & ~has_track).sum()),
+        "nan": seq.nan_rows, "not_in_scene": seq.unscened_rows, **checked,
+        "static": int((usable & (label == int(layout.Label.STATIC))).sum()),
+        "other_label": int((usable & ~vehicle & (label != int(layout.Label.STATIC))).sum()),
+        "vehicle_without_track": int((usable & vehicle & ~has_track).sum()),
     }
-    rows = np.flatnonzero(vehicle & has_track)
+    rows = np.flatnonzero(usable & vehicle & has_track)
     track_names, track_index = np.unique(track[rows], return_inverse=True)
     scene = seq.row_scene[rows]
     vr = radar["vr_compensated"][rows].astype(np.float64)
@@ -239,6 +398,9 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     else:
         px, py = radar["x_cc"][rows], radar["y_cc"][rows]
         angle = phi
+    suspect, suspect_notes = _suspect_clusters(seq, track_names, usable & has_track, starts, c_track, c_scene, px, py,
+                                               name)
+    notes += suspect_notes
     noise = options.noise
     rng_ = radar["range_sc"][rows]
     azimuth_std = noise.azimuth_std(radar["azimuth_sc"][rows])
@@ -390,15 +552,20 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
         "ego_speed": take(odo["vx"][oi], np.nan).astype(np.float32),
         "ego_yaw_rate": take(odo["yaw_rate"][oi], np.nan).astype(np.float32),
     }
+    for key in _FINITE_COLUMNS:  # every input was checked: a non-finite output is a bug here
+        if n_rows and not np.isfinite(np.asarray(columns[key])[real]).all():
+            raise RuntimeError(f"{name}: column {key!r} has a non-finite value on a real step although every input "
+                               "passed its checks; a bug in datamodules.convert")
     kept = int(keep_det.sum())
     stats = {
         "sequence": name, "split": split, "sequence_index": sequence_index,
         "points": {"read": seq.rows_total, "kept": kept, "dropped": dropped,
                    "selected": int(n_points[keep].sum()) if n_clusters else 0},
         "tracks": {"vehicle_tracks": int(len(track_names)), "with_windows": int((n_win > 0).sum())},
-        "clusters": {"all": int(n_clusters), "in_windows": int(keep.sum())},
+        "clusters": {"all": int(n_clusters), "in_windows": int(keep.sum()), "suspect": suspect},
         "windows": int(len(win_track)), "steps": int(real.sum()), "padded_steps": int((~real).sum()),
         "targets": {"ground_truth": int((found & keep).sum()), "centroid": int((~found & keep).sum())},
+        "notes": notes,
     }
     table = schema.build_table(columns, metadata={
         b"kalmanbench.stats": json.dumps(stats).encode(),
@@ -472,8 +639,8 @@ def _convert_one(job):
     if path.is_file():
         return _finished_stats(path, options.fingerprint())
     table, stats = convert_sequence(dataset, name, index, options)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    files.make_output_dir(path.parent, "split folder")
+    tmp = files.temporary_path(path)
     pq.write_table(table, tmp, row_group_size=max(options.window, 1) * 2048)
     os.replace(tmp, path)
     return stats
@@ -538,10 +705,22 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
         warnings.warn(f"{dataset.root}: no {layout.SIMULATION_JSON} and no noise given: R uses the simulator's default "
                       f"radar noise {options.noise.to_dict()}; pass the sensor's own (kalmanbench data convert "
                       "--range-std/--azimuth-std-*/--doppler-std)", UserWarning, stacklevel=2)
-    dst = Path(dst)
-    dst.mkdir(parents=True, exist_ok=True)
-    for stale in dst.glob("*/.*.tmp-*"):  # leftovers of a crashed run: never looked finished
-        stale.unlink()
+    dst = files.make_output_dir(dst, "conversion's output folder")
+    with files.exclusive_lock(dst, LOCK_NAME, "conversion") as locked:
+        # Leftovers of a crashed run never looked finished. Holding the lock, no other
+        # conversion can be writing here, so every temporary is stale; without one (a
+        # filesystem without locks) only those of dead processes are.
+        for pattern in ("*/.*.parquet.tmp-*", ".manifest.json.tmp-*"):
+            files.remove_stale_temporaries(dst, pattern, every=locked)
+        manifest = _convert_locked(dataset, dst, options, noise_source, sequences, workers, progress)
+    for stats in manifest["sequences"]:
+        for note in stats.get("notes", ()):
+            warnings.warn(note, UserWarning, stacklevel=2)
+    return manifest
+
+
+def _convert_locked(dataset: RadarScenes, dst: Path, options: ConvertOptions, noise_source: str, sequences, workers: int,
+                    progress: bool) -> dict:
     all_names = dataset.sequence_names()
     names = all_names if sequences is None else [n for n in all_names if n in set(sequences)]
     missing = set(sequences or ()) - set(all_names)
@@ -561,7 +740,7 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
         results = [_convert_one(job) for job in bar(jobs)]
     results.sort(key=lambda s: s["sequence_index"])
     manifest = _manifest(dataset, options, noise_source, results)
-    tmp = dst / f".manifest.json.tmp-{os.getpid()}"
+    tmp = files.temporary_path(dst / "manifest.json")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, dst / "manifest.json")
     return manifest
@@ -572,8 +751,8 @@ def _manifest(dataset: RadarScenes, options: ConvertOptions, noise_source: str, 
         out = 0
         for r in results:
             value = r
-            for key in path:
-                value = value[key]
+            for depth, key in enumerate(path):  # a file finished by an earlier version may lack a newer count: 0
+                value = value.get(key, 0 if depth == len(path) - 1 else {})
             out += value
         return out
 
@@ -597,7 +776,8 @@ def _manifest(dataset: RadarScenes, options: ConvertOptions, noise_source: str, 
             "dropped": {reason: total(("points", "dropped", reason)) for reason in DROP_REASONS},
         },
         "tracks": {"vehicle_tracks": total(("tracks", "vehicle_tracks")), "with_windows": total(("tracks", "with_windows"))},
-        "clusters": {"all": total(("clusters", "all")), "in_windows": total(("clusters", "in_windows"))},
+        "clusters": {"all": total(("clusters", "all")), "in_windows": total(("clusters", "in_windows")),
+                     "suspect": {reason: total(("clusters", "suspect", reason)) for reason in SUSPECT_REASONS}},
         "windows": total(("windows",)), "steps": total(("steps",)), "padded_steps": total(("padded_steps",)),
         "targets": {"ground_truth": total(("targets", "ground_truth")), "centroid": total(("targets", "centroid"))},
         "splits": splits,

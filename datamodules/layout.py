@@ -86,6 +86,28 @@ class Label(enum.IntEnum):
     STATIC = 11
 
 
+# sequences.json categories the project knows, each the name of its Parquet split:
+# RadarScenes' own (train, validation) and the simulator's two test drives (eight, follow).
+# Any other category is refused by name (a typo would otherwise become a split of its own).
+SEQUENCE_CATEGORIES = ("train", "validation", "eight", "follow")
+
+# Physical plausibility bounds the converter checks every value it uses against: a value
+# outside is a corrupt row, not a measurement. Generous on purpose (RadarScenes' radars
+# reach ~100 m; no road vehicle drives 200 m/s), so a real detection never trips them,
+# while 1e30 or 3e38 (which float32 arithmetic turns into inf) always does.
+MAX_RANGE_M = 1000.0  # 0 < range_sc < this
+MAX_AZIMUTH_RAD = math.pi  # |azimuth_sc| <= this (an angle of the sensor's field of view)
+MAX_SPEED_M_S = 200.0  # |vr_compensated|, |odometry vx|, |ground-truth vx, vy| < this (720 km/h)
+MAX_COORDINATE_M = 1e6  # |x|, |y| of any position, car or sequence frame (odometry, detections, ground truth) < this
+MAX_YAW_RAD = 1e3  # |odometry yaw_seq| < this (wrapped or unwrapped: ~160 turns)
+MAX_YAW_RATE_RAD_S = 10.0  # |odometry yaw_rate| < this
+MAX_ACCELERATION_M_S2 = 100.0  # |ground-truth ax, ay| < this (10 g)
+# A cluster (one track_id in one scan) whose detections spread wider than this (the
+# diagonal of their bounding box) is not one vehicle: the longest road vehicles allowed in
+# Germany, where RadarScenes was recorded, are 25.25 m. Such clusters are counted and
+# warned about (two objects sharing a track_id), not changed.
+MAX_CLUSTER_SPREAD_M = 30.0
+
 # The paper's targets: motorized vehicles with at least four wheels.
 ROAD_VEHICLE_LABELS = (Label.CAR, Label.LARGE_VEHICLE, Label.TRUCK, Label.BUS)
 

@@ -9,8 +9,9 @@ in ``RadarScenes/data/``; passing ``RadarScenes/`` also works). Sequences live i
 
 Every field is cast on read to a fixed dtype (timestamps int64 microseconds, sensor and
 label ids int8, floats float64, ids bytes), so nothing downstream depends on the file's
-integer widths or string lengths. Rows with a NaN in any float field (the last rows of
-real sequences 149-157) are skipped and counted.
+integer widths or string lengths. Rows with a NaN (or another non-finite value) in any
+loaded float field (the last rows of real sequences 149-157) are skipped and counted. A
+sequence's category must be one of :data:`~datamodules.layout.SEQUENCE_CATEGORIES`.
 
 Example:
     >>> from datamodules.simulate import simulate_dataset
@@ -72,7 +73,8 @@ class SequenceData:
 
     ``radar`` maps field name -> array over the kept rows, ``row_scene`` gives each kept
     row's scene (index into ``scenes``), ``rows_total`` counts all rows in the file and
-    ``nan_rows`` those skipped.
+    ``nan_rows`` those skipped; ``row_index`` is each kept row's index in the file (None:
+    every row was kept, so the index is the position).
     """
 
     name: str
@@ -86,6 +88,11 @@ class SequenceData:
     nan_rows: int
     unscened_rows: int = 0  # finite rows outside every scene's radar_indices
     meta: dict = field(default_factory=dict)
+    row_index: np.ndarray | None = None
+
+    def file_row(self, position) -> int:
+        """The row in radar_data.h5 of the kept row at ``position``."""
+        return int(position if self.row_index is None else self.row_index[position])
 
 
 def _load_json(path: Path) -> dict:
@@ -131,6 +138,10 @@ class RadarScenes:
         self.sequences: dict[str, str] = {}
         for name, entry in entries.items():
             category = _require(entry, "category", sequences_path, "a string category", f"sequences.{name}.")
+            if category not in layout.SEQUENCE_CATEGORIES:  # a typo would become a split of its own
+                raise RadarScenesFormatError(sequences_path, f"sequences.{name}.category",
+                                             f"one of the known categories {list(layout.SEQUENCE_CATEGORIES)}",
+                                             repr(category))
             self.sequences[name] = str(category)
         self.mountings, self.mounting_source = self._read_mountings()
         if ground_truth_dir is None:
@@ -232,13 +243,15 @@ class RadarScenes:
         keep = finite & covered
         nan_rows = int((~finite).sum())
         unscened = int((finite & ~covered).sum())
+        row_index = None
         if not keep.all():
             radar = {key: value[keep] for key, value in radar.items()}
             row_scene = row_scene[keep]
+            row_index = np.flatnonzero(keep)
         return SequenceData(
             name=name, category=self.sequences[name], path=folder, radar=radar, odometry=odometry,
             scenes=scenes, row_scene=row_scene, rows_total=rows_total, nan_rows=nan_rows,
-            unscened_rows=unscened,
+            unscened_rows=unscened, row_index=row_index,
             meta={k: scenes_json.get(k) for k in ("sequence_name", "first_timestamp", "last_timestamp")},
         )
 

@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datamodules.layout import SEQUENCE_CATEGORIES
 from datamodules.selection import MAX_POINTS
 
 SCHEMA_VERSION = 2  # 2: the raw detections (detection_z, detection_R, detection_mask, sensor_pose)
@@ -23,7 +24,7 @@ STATE_DIM = 6
 MEASUREMENT_DIM = 4
 DETECTION_DIM = 3  # range, azimuth, compensated Doppler (estimators.measurements.RadarDetection)
 SENSOR_POSE_DIM = 3  # x, y, yaw of the detecting radar in the tracking frame
-SPLITS = ("train", "validation", "eight", "follow")
+SPLITS = SEQUENCE_CATEGORIES  # a split per known sequences.json category, named after it
 
 TARGET_NONE, TARGET_GROUND_TRUTH, TARGET_CENTROID = 0, 1, 2
 

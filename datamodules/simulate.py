@@ -41,7 +41,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from datamodules import layout, trajectories
+from datamodules import files, layout, trajectories
 from datamodules.layout import Label, Manoeuvre
 from datamodules.radar_model import EgoAtScan, ObjectsAtScan, RadarModel, clutter_detections, object_detections, scan_schedule
 
@@ -389,6 +389,7 @@ def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: Rad
         raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
     config = PRESETS[preset]
     out_dir = Path(out_dir)
+    files.check_links(out_dir, "dataset folder")  # a link loop would fail only after the whole simulation
     marker = out_dir / layout.GROUND_TRUTH_DIR / layout.SIMULATION_JSON
     if marker.is_file():
         done = json.loads(marker.read_text())

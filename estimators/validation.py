@@ -52,8 +52,8 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = (), measurement
         _fail(keys.MEASUREMENT_Z, f"shape {tuple(z.shape)}, expected [*B, P, {n}]{model}")
     batch, n_points = z.shape[:-2], z.shape[-2]
     if z.dtype not in SUPPORTED_DTYPES:
-        _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected one of {[str(d) for d in SUPPORTED_DTYPES]}: the filters "
-              "factorise covariances, which half precision cannot hold; cast the inputs (e.g. td.float())")
+        _fail(keys.MEASUREMENT_Z, f"dtype {z.dtype}, expected one of the supported dtypes {[str(d) for d in SUPPORTED_DTYPES]}; "
+              "cast the inputs (e.g. td.float())")
     expected = {
         keys.MEASUREMENT_R: ((*batch, n_points, n, n), z.dtype),
         keys.MEASUREMENT_MASK: ((*batch, n_points), torch.bool),

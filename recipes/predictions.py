@@ -2,8 +2,10 @@
 
 ``predictions-rank<r>.parquet`` under ``output_dir``, one file per process; the columns, the
 provenance in the file's metadata and how to join it with the dataset are in
-``datamodules/PREDICTIONS_SCHEMA.md``. Files are written under a temporary name and renamed
-when the epoch ends, so a file that exists is complete.
+``datamodules/PREDICTIONS_SCHEMA.md``. Files are written under a temporary name
+(``.predictions-rank<r>.parquet.tmp-<pid>``) and renamed when the epoch ends, so a file that
+exists is complete; a run deletes the temporaries that killed runs left there (those whose
+process is gone, see :func:`datamodules.files.remove_stale_temporaries`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from lightning.pytorch.callbacks import BasePredictionWriter
 
+from datamodules import files
 from estimators import keys
 
 IDENTITY = ("split", "sequence", "track_id")  # looked up in the dataset by window_id
@@ -105,13 +108,20 @@ class ParquetPredictionWriter(BasePredictionWriter):
     def _final(self, trainer) -> Path:
         return self.output_dir / f"predictions-rank{trainer.global_rank}.parquet"
 
+    def on_predict_start(self, trainer, pl_module) -> None:
+        """Create the folder and delete stale temporaries: those of dead processes, of this
+        rank's file (of every rank's when this run is one process: no other rank of it runs)."""
+        files.make_output_dir(self.output_dir, "predictions folder")
+        mine = self._final(trainer).name if trainer.world_size > 1 else "predictions-rank*.parquet"
+        files.remove_stale_temporaries(self.output_dir, f".{mine}{files.TEMPORARY_MARK}*")
+
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
         table = predictions_table(prediction)
         if self._writer is None:
             self._identity = window_identity(trainer.datamodule)
             table = self._with_identity(table)
-            self.output_dir.mkdir(parents=True, exist_ok=True)
-            self._tmp = self.output_dir / f".{self._final(trainer).name}.tmp-{os.getpid()}"
+            files.make_output_dir(self.output_dir, "predictions folder")
+            self._tmp = files.temporary_path(self._final(trainer))
             schema = table.schema.with_metadata({b"kalmanbench.provenance": json.dumps(provenance(trainer, pl_module)).encode()})
             self._writer = pq.ParquetWriter(self._tmp, schema)
         else:
