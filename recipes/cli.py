@@ -8,6 +8,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -60,6 +61,43 @@ def trainer_cli(argv: list[str], from_command_line: bool = False):
             parser.link_arguments("data.precision", "model.precision")
             parser.link_arguments("data.test_splits", "model.test_names")
 
+        def instantiate_trainer(self, **kwargs):
+            """The recipe's trainer, writing checkpoints atomically (unless the recipe names a
+            CheckpointIO of its own) and with every checkpoint folder a real path."""
+            from lightning.pytorch.plugins.io import CheckpointIO
+
+            from recipes.checkpoints import AtomicCheckpointIO, CheckpointFolders
+
+            config = {**self._get(self.config_init, "trainer", default={}), **kwargs}
+            plugins = config.get("plugins")
+            plugins = [] if plugins is None else list(plugins) if isinstance(plugins, (list, tuple)) else [plugins]
+            if not any(isinstance(plugin, CheckpointIO) for plugin in plugins):
+                plugins.append(AtomicCheckpointIO())
+            callbacks = config.get("callbacks")
+            callbacks = [] if callbacks is None else list(callbacks) if isinstance(callbacks, list) else [callbacks]
+            return super().instantiate_trainer(**{**kwargs, "plugins": plugins, "callbacks": [CheckpointFolders(), *callbacks]})
+
+        def _parse_ckpt_path(self) -> None:
+            """Lightning's reads a ``--ckpt_path``'s hyper-parameters into the recipe over what the
+            recipe says: a new learning rate given on resume is dropped without a word, and a
+            linked value (``test_names``, ``precision``) parted from the data module's. Here the
+            recipe's values stand: the checkpoint is read (a file that is not one is named), and a
+            ``fit`` resumed with other hyper-parameters than the checkpoint's is refused, naming
+            each with its old and new value."""
+            from recipes.checkpoints import AtomicCheckpointIO
+            from recipes.task import RESUME_HYPERPARAMETERS, refuse_changed_hyperparameters
+
+            subcommand = self.config.get("subcommand")
+            ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+            if not ckpt_path or not Path(ckpt_path).is_file():  # "last", "best", or missing: Lightning's
+                return
+            checkpoint = AtomicCheckpointIO().load_checkpoint(ckpt_path, map_location="cpu", weights_only=True)
+            if subcommand == "fit":
+                model = self.config[subcommand].get("model") or {}
+                wanted = {name: model.get(name) for name in RESUME_HYPERPARAMETERS if name in model}
+                refuse_changed_hyperparameters(f"checkpoint {str(ckpt_path)!r}", checkpoint.get("hyper_parameters") or {},
+                                               wanted)
+
         def before_instantiate_classes(self) -> None:
             config = self.config[self.subcommand] if self.subcommand else self.config
             share_log_version(config["trainer"].get("logger"))
@@ -98,6 +136,106 @@ def share_log_version(loggers) -> None:
             args["version"] = version
 
 
+HELP_FLAGS = ("-h", "--help")
+# What a trainer command's help text is made of besides the installed packages: the sources of
+# the task, the data module and every estimator (the help lists an argument's known subclasses).
+HELP_SOURCES = ("recipes", "estimators", "datamodules")
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+HELP_ENVIRONMENT = ("JSONARGPARSE_", "LIGHTNING_", "PL_", "KALMANBENCH_", "NO_COLOR", "FORCE_COLOR", "PYTHON_COLORS")
+
+
+def help_cache_file(command: str) -> Path:
+    """Where ``kalmanbench COMMAND --help`` is kept, named by everything its text depends on.
+
+    The help is LightningCLI's, built from Lightning's, the task's, the data module's and the
+    estimators' signatures and docstrings: importing Lightning and torch for it takes most of
+    ten seconds, which a kept copy saves. The name hashes the Python, the installed packages
+    (the site-packages folders' modification times: an install or removal changes them), the
+    modification time and size of every source file of the project's packages, the terminal's
+    width and the environment variables that could change the text, so any of these changing
+    makes a new one (``$KALMANBENCH_CACHE/help``, default ``~/.cache/kalmanbench/help``).
+    """
+    import hashlib
+    import shutil
+    import sysconfig
+
+    root = PROJECT_ROOT
+    stamp: list = [command, sys.version, sys.executable, shutil.get_terminal_size().columns,
+                          bool(getattr(sys.stdout, "isatty", lambda: False)())]
+    for folder in sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")}):
+        stamp.append((folder, os.stat(folder).st_mtime_ns if os.path.isdir(folder) else None))
+    for package in HELP_SOURCES:
+        for dirpath, dirnames, filenames in os.walk(root / package):
+            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+            for name in sorted(f for f in filenames if f.endswith(".py")):
+                info = os.stat(os.path.join(dirpath, name))
+                stamp.append((os.path.relpath(os.path.join(dirpath, name), root), info.st_mtime_ns, info.st_size))
+    stamp += sorted((k, v) for k, v in os.environ.items() if k.startswith(HELP_ENVIRONMENT))
+    digest = hashlib.sha256(repr(stamp).encode()).hexdigest()[:20]
+    cache = Path(os.environ.get("KALMANBENCH_CACHE", Path.home() / ".cache" / "kalmanbench"))
+    return cache / "help" / f"{command}-{digest}.txt"
+
+
+class _Tee:
+    """``sys.stdout`` as it is, with what is written also kept."""
+
+    def __init__(self, stream) -> None:
+        self._stream, self.parts = stream, []
+
+    def write(self, text: str) -> int:
+        self.parts.append(text)
+        return self._stream.write(text)
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def trainer_help(command: str, argv: list[str], from_command_line: bool) -> int:
+    """``kalmanbench COMMAND --help``: the kept text if there is one for this installation
+    (:func:`help_cache_file`), else LightningCLI's, kept for the next time."""
+    try:
+        kept = help_cache_file(command)
+    except OSError:
+        kept = None
+    try:
+        text = kept.read_text(encoding="utf-8") if kept is not None else None
+    except (OSError, UnicodeDecodeError):
+        text = None
+    if text:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return 0
+    tee, stdout = _Tee(sys.stdout), sys.stdout
+    sys.stdout = tee
+    try:
+        trainer_cli(argv, from_command_line)
+    except SystemExit as done:
+        text = "".join(tee.parts)
+        if done.code in (0, None) and text and kept is not None:
+            _keep(kept, text)
+        raise
+    finally:
+        sys.stdout = stdout
+    return 0
+
+
+def _keep(path: Path, text: str) -> None:
+    """Write ``path`` whole or not at all, replacing the command's older kept help; a cache that
+    cannot be written is no error."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary.write_text(text, encoding="utf-8")
+        os.replace(temporary, path)
+        command = path.name.rsplit("-", 1)[0]
+        for old in path.parent.glob(f"{command}-*.txt"):
+            if old != path:
+                old.unlink(missing_ok=True)
+    except OSError:
+        with contextlib.suppress(OSError):
+            temporary.unlink(missing_ok=True)
+
+
 def run_reporting_user_errors(command: str, work) -> int:
     """Run ``work``; a user's error (:data:`USER_ERRORS`) becomes one line and exit status 1."""
     try:
@@ -134,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"kalmanbench {command}: a recipe is needed, e.g. kalmanbench {command} --config "
                   f"recipes/configs/kalmannet.yaml; see kalmanbench {command} --help", file=sys.stderr)
             return 2
+        if len(rest) == 1 and rest[0] in HELP_FLAGS:  # kept: LightningCLI's help costs Lightning's import
+            return trainer_help(command, argv, from_command_line)
         return run_reporting_user_errors(command, lambda: trainer_cli(argv, from_command_line))
     print(f"kalmanbench: unknown command {command!r}\n{usage()}", file=sys.stderr)
     return 2

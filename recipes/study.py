@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import platform
 import time
@@ -41,7 +42,7 @@ from estimators.baseline import MeasurementBaseline
 from estimators.imm import DEFAULT_TURN_RATE
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
-from recipes.task import TARGET_KEYS, EstimatorTask
+from recipes.task import TARGET_KEYS, EstimatorTask, class_name
 
 SCENES = ("eight", "follow")
 # The evaluation sets, in report order. Table I is the held-out split against centroid
@@ -237,6 +238,7 @@ def _trainer(out: Path, name: str, epochs: int, patience: int, progress: bool) -
     stop = L.pytorch.callbacks.EarlyStopping(monitor="val/loss", mode="min", patience=patience)
     trainer = L.Trainer(
         max_epochs=epochs, accelerator="auto", devices=1, callbacks=[best, stop],
+        plugins=[EstimatorTask.CHECKPOINT_IO()],  # checkpoints whole or absent (recipes/checkpoints.py)
         logger=L.pytorch.loggers.CSVLogger(out / "logs", name=slug), enable_progress_bar=progress,
         enable_model_summary=False, log_every_n_steps=1, num_sanity_val_steps=0, deterministic=True)
     return trainer, best
@@ -247,6 +249,12 @@ def train(out: Path, name: str, task: EstimatorTask, datamodule: RadarClusterDat
     """Fit ``task`` until its validation loss stops improving; keep the best epoch's weights."""
     trainer, best = _trainer(out, name, epochs, patience, progress)
     trainer.fit(task, datamodule=datamodule)
+    score = best.best_model_score
+    if not best.best_model_path or score is None or not math.isfinite(float(score)):  # Lightning keeps a NaN epoch as inf
+        raise ValueError(f"the study's {name} ({class_name(task.estimator)}) recorded no best checkpoint: its validation "
+                         f"loss was never finite in {trainer.current_epoch} epochs ({task.skipped_steps} of "
+                         f"{trainer.global_step + task.skipped_steps} optimiser steps skipped for a non-finite loss or "
+                         f"gradient); its logs are in {out / 'logs'}")
     checkpoint = torch.load(best.best_model_path, map_location="cpu", weights_only=True)
     task.load_state_dict(checkpoint["state_dict"])
     torch.save(task.estimator.state_dict(), Path(best.best_model_path).with_name("estimator.pt"))

@@ -12,6 +12,7 @@ import math
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities import rank_zero_warn
 from tensordict import TensorDictBase
 
 from estimators import keys
@@ -19,10 +20,34 @@ from estimators.base import Estimator
 from estimators.losses import DistanceWeightedLoss
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
+from recipes.checkpoints import AtomicCheckpointIO
 
 # What the loss and the metrics read beside the estimator's outputs (the step NIS fuses the
 # step's measurement points).
 TARGET_KEYS = ("target", keys.STEP_MASK, "measurement", keys.IS_INIT)
+
+
+def class_name(obj) -> str:
+    """``module.QualName`` of ``obj``'s class."""
+    return f"{type(obj).__module__}.{type(obj).__qualname__}"
+
+
+# Hyper-parameters a resumed ``fit`` must share with its checkpoint: Adam's restored state
+# carries the learning rate and weight decay it was trained with, so a new value would be
+# ignored without a word. ``test_names`` (which splits are tested) may change.
+RESUME_HYPERPARAMETERS = ("learning_rate", "weight_decay", "max_grad_norm", "precision")
+
+
+def refuse_changed_hyperparameters(where: str, saved: dict, wanted: dict) -> None:
+    """Refuse resuming ``fit`` from a checkpoint (``where``: how to name it) whose
+    hyper-parameters ``saved`` differ from this run's ``wanted``, naming each, old and new."""
+    changed = [(name, saved[name], wanted[name]) for name in RESUME_HYPERPARAMETERS
+               if name in saved and name in wanted and saved[name] != wanted[name]]
+    if changed:
+        listed = ", ".join(f"{name} {old!r} -> {new!r}" for name, old, new in changed)
+        raise ValueError(f"resuming {where} with other hyper-parameters than it was trained with ({listed}): a "
+                         "resumed run would go on with the checkpoint's (Adam's restored state holds them), so "
+                         "resume with the checkpoint's values, or train a new run (without --ckpt_path) with these")
 
 
 def results_table(results: dict[str, dict[str, float]]) -> str:
@@ -59,6 +84,10 @@ class EstimatorTask(L.LightningModule):
         187788
     """
 
+    # The CheckpointIO a trainer of this task writes with (the command line's and the study's):
+    # checkpoints whole or absent, and a file that is not one refused by name.
+    CHECKPOINT_IO = AtomicCheckpointIO
+
     def __init__(
         self,
         estimator: Estimator,
@@ -75,6 +104,8 @@ class EstimatorTask(L.LightningModule):
         if precision not in ("float32", "float64"):
             raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
         self.save_hyperparameters(ignore=["estimator", "loss"])
+        # Which estimator the weights are of: a checkpoint of another class is refused by name.
+        self.hparams["estimator_class"] = class_name(estimator)
         self.estimator = estimator.double() if precision == "float64" else estimator
         self.loss = loss if loss is not None else DistanceWeightedLoss(step_mask_key=keys.STEP_MASK)
         self.learning_rate, self.weight_decay, self.max_grad_norm = learning_rate, weight_decay, max_grad_norm
@@ -84,6 +115,8 @@ class EstimatorTask(L.LightningModule):
         self.test_metrics = torch.nn.ModuleList(EstimationMetrics(keep_traces=True) for _ in self.test_names)
         self.test_results: dict[str, dict[str, float]] = {}
         self.skipped_steps = 0
+        self._epoch_skipped: dict[str, int] = {}  # this epoch's skipped optimiser steps, by what was non-finite
+        self._epoch_batches = 0
 
     def learnable_parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in self.estimator.parameters() if p.requires_grad]
@@ -105,6 +138,34 @@ class EstimatorTask(L.LightningModule):
                 raise ValueError(f"dataset/estimator schema mismatch: the dataset's {name} is {found}, "
                                  f"the estimator{model} expects {expected}; for raw detections use "
                                  "data.measurement: detections with a RadarDetection measurement model")
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """Before the weights are loaded: a checkpoint of another estimator class, or whose
+        weights do not fit this estimator, is refused naming both; a resumed ``fit`` whose
+        hyper-parameters differ from the checkpoint's is refused naming each (old and new)."""
+        trainer = self._trainer
+        path = getattr(trainer, "ckpt_path", None) if trainer is not None else None
+        where = f"checkpoint {str(path)!r}" if path else "the checkpoint"
+        saved = checkpoint.get("hyper_parameters") or {}
+        mine = class_name(self.estimator)
+        theirs = saved.get("estimator_class")
+        if theirs is not None and theirs != mine:
+            raise ValueError(f"{where} holds the weights of estimator class {theirs}, but the recipe's estimator is "
+                             f"{mine}: use a checkpoint saved with {mine}, or set model.estimator to {theirs}")
+        own, loaded = self.state_dict(), checkpoint.get("state_dict") or {}
+        missing = [k for k in own if k not in loaded]
+        unexpected = [k for k in loaded if k not in own]
+        reshaped = [f"{k} {tuple(loaded[k].shape)} (expected {tuple(own[k].shape)})" for k in own
+                    if k in loaded and hasattr(loaded[k], "shape") and tuple(loaded[k].shape) != tuple(own[k].shape)]
+        if reshaped or (self.strict_loading and (missing or unexpected)):
+            found = "; ".join(part for part in (
+                f"missing {missing[:3]}{' ...' if len(missing) > 3 else ''}" if missing else "",
+                f"unexpected {unexpected[:3]}{' ...' if len(unexpected) > 3 else ''}" if unexpected else "",
+                f"other shapes: {', '.join(reshaped[:3])}{' ...' if len(reshaped) > 3 else ''}" if reshaped else "") if part)
+            raise ValueError(f"{where} does not fit the recipe's {mine} ({found}): it was saved with another "
+                             f"estimator{f' ({theirs})' if theirs else ''} or another configuration of it")
+        if trainer is not None and trainer.state.fn == "fit":
+            refuse_changed_hyperparameters(where, saved, dict(self.hparams))
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.learnable_parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
@@ -145,9 +206,32 @@ class EstimatorTask(L.LightningModule):
 
     def _skip(self, what: str) -> None:
         self.skipped_steps += 1
+        self._epoch_skipped[what] = self._epoch_skipped.get(what, 0) + 1
         self.log("train/skipped_steps", float(self.skipped_steps))
         self.print(f"step {self.global_step}: non-finite {what}, optimiser step skipped")
         return None
+
+    def on_train_epoch_start(self) -> None:
+        self._epoch_skipped: dict[str, int] = {}
+        self._epoch_batches = 0
+
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        self._epoch_batches += 1
+
+    def on_train_epoch_end(self) -> None:
+        """An epoch whose every optimiser step was skipped trained nothing: an error naming the
+        estimator, not a run that ends well with untrained weights; some skipped: a warning."""
+        skipped = sum(self._epoch_skipped.values())
+        if not skipped:
+            return
+        reasons = ", ".join(f"{count} non-finite {what}" for what, count in self._epoch_skipped.items())
+        name = class_name(self.estimator)
+        if skipped >= self._epoch_batches:
+            raise ValueError(
+                f"{name}: every optimiser step of epoch {self.current_epoch} was skipped ({reasons} of {self._epoch_batches} "
+                "batches): nothing was trained. Check the data for non-finite or implausible values "
+                "(kalmanbench data convert reports what it drops), or lower model.learning_rate")
+        rank_zero_warn(f"{name}: epoch {self.current_epoch} skipped {skipped} of {self._epoch_batches} optimiser steps ({reasons})")
 
     def validation_step(self, batch: TensorDictBase, batch_idx: int) -> None:
         out = self(batch)

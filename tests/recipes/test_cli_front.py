@@ -79,3 +79,67 @@ def test_the_debug_switch_shows_a_user_errors_traceback(tmp_path, monkeypatch):
     monkeypatch.setenv("KALMANBENCH_DEBUG", "1")
     with pytest.raises(OSError):
         main(["data", "simulate", str(tmp_path / "file" / "raw"), "--preset", "smoke", "--no-progress"])
+
+
+HEAVY = ("torch", "lightning", "torchrl", "tensordict", "matplotlib", "tensorboard", "jsonargparse")
+
+
+def test_a_trainer_commands_help_is_kept_and_then_printed_without_importing_lightning(tmp_path, monkeypatch, capsys):
+    """`kalmanbench fit --help` is LightningCLI's (Lightning and torch imported for it); the next
+    one prints the kept text, identical, without importing any of them."""
+    import os
+
+    import pytest
+
+    monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path))
+    monkeypatch.setenv("COLUMNS", "100")
+    with pytest.raises(SystemExit) as done:
+        main(["fit", "--help"])
+    assert done.value.code == 0
+    fresh = capsys.readouterr().out
+    assert "--trainer.max_epochs" in fresh and "--model.estimator" in fresh and "--ckpt_path" in fresh
+    kept = list((tmp_path / "help").glob("fit-*.txt"))
+    assert len(kept) == 1 and kept[0].read_text() == fresh
+    code = ("import sys; from recipes.cli import main; code = main(['fit', '--help']); "
+            f"print('HEAVY', sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})), code)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout == fresh + "HEAVY [] 0\n"
+
+
+def test_kept_help_is_only_for_the_bare_help_and_only_while_nothing_it_depends_on_changed(tmp_path, monkeypatch,
+                                                                                         capsys):
+    from pathlib import Path
+
+    import pytest
+
+    import recipes.cli
+    from recipes.cli import help_cache_file
+
+    monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path))
+    monkeypatch.setenv("COLUMNS", "100")
+    kept = help_cache_file("fit")
+    kept.parent.mkdir(parents=True)
+    kept.write_text("KEPT HELP\n")
+    assert main(["fit", "-h"]) == 0 and capsys.readouterr().out == "KEPT HELP\n"
+    # With a recipe (whose classes can add to the help): LightningCLI's, never the kept text.
+    configs = Path(recipes.cli.__file__).parent / "configs"
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", str(configs / "kf.yaml"), "--help"])
+    out = capsys.readouterr().out
+    assert "KEPT HELP" not in out and "--trainer.max_epochs" in out
+    # Another command, terminal width, setting or source file: another kept file.
+    assert help_cache_file("test") != kept
+    monkeypatch.setenv("COLUMNS", "120")
+    assert help_cache_file("fit") != kept
+    monkeypatch.setenv("COLUMNS", "100")
+    monkeypatch.setenv("JSONARGPARSE_DEFAULT_ENV", "true")
+    assert help_cache_file("fit") != kept
+    monkeypatch.delenv("JSONARGPARSE_DEFAULT_ENV")
+    source = tmp_path / "project" / "recipes" / "task.py"
+    source.parent.mkdir(parents=True)
+    source.write_text("x = 1\n")
+    monkeypatch.setattr(recipes.cli, "PROJECT_ROOT", tmp_path / "project")
+    before = help_cache_file("fit")
+    source.write_text("x = 22\n")
+    assert help_cache_file("fit") != before
