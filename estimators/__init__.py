@@ -4,7 +4,7 @@ from estimators import backends, dense, keys, scan
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
-from estimators.measurements import MeasurementModel, Position, PositionVelocity, RadarDetection
+from estimators.measurements import MeasurementModel, Position, PositionVelocity, RadarDetection, VisibleFace
 from estimators.kalmannet import KalmanNet
 from estimators.oracle import OracleFilter
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
@@ -25,6 +25,7 @@ __all__ = [
     "Position",
     "PositionVelocity",
     "RadarDetection",
+    "VisibleFace",
     "SigmaPoints",
     "UnscentedKalmanFilter",
     "dense",

@@ -12,6 +12,8 @@ beyond the state (a radar's pose), read from the step's tensordict under
 * :class:`RadarDetection`: ``z = (range, azimuth, range rate)`` of one detection in the frame
   of a sensor whose pose in the tracking frame is given per point (nonlinear: the Kalman
   filter becomes an EKF, or use the unscented filter).
+* :class:`VisibleFace`: the fused ``(x, y, vx, vy)`` of an extended object, whose position lies
+  on the faces the sensor sees (an oriented box of the class's nominal size), not at its centre.
 
 Example:
     >>> import torch
@@ -242,6 +244,118 @@ class RadarDetection(MeasurementModel):
 
     def extra_repr(self) -> str:
         return f"tangential_velocity_std={self.tangential_velocity_std:g}"
+
+
+class VisibleFace(MeasurementModel):
+    """The fused radar point ``(x, y, vx, vy)`` of an extended object: it lies on the faces
+    the sensor sees, not at the centre.
+
+    A radar's reflections come from the object's visible contour, so their mean sits between
+    half the width and half the length nearer the sensor than the centre, along the line of
+    sight; a centre-point model takes that offset for zero-mean noise. Here ``h`` maps the
+    state to the *expected visible point* of an oriented box of ``length`` x ``width`` (the
+    object class's nominal size), heading along the velocity, seen from the sensor at ``s``
+    (``("measurement", "sensor_pose")``, per point): each visible face weighted by its
+    length projected across the line of sight ``u = (c − s)/|c − s|``. With ``a = e·u`` and
+    ``b = e⊥·u`` (``e`` the heading), the face midpoints' weighted mean is, in closed form,
+
+        ``p = c − (L W / 2) u / (W |a| + L |b|)``,
+
+    half the length seen end-on, half the width seen side-on, always along ``u``. Below
+    ``heading_speed`` the heading is unknown: the denominator blends towards its mean over
+    headings, ``2 (W + L) / π``, with weight ``|v|² / (|v|² + heading_speed²)``. The velocity
+    components are observed as they are (``v``). The Jacobian is analytic (tested against
+    autograd). A track starts at the measured point moved back by the offset the sensor's
+    line of sight gives with the measured velocity's heading.
+
+    Args:
+        length, width: the box's size (m), the class's nominal one (a car: 4.5 x 1.8).
+        heading_speed: the speed (m/s) below which the heading from the velocity is given
+            less weight.
+
+    Example:
+        >>> import torch
+        >>> face = VisibleFace(length=4.0, width=2.0)
+        >>> pose = {SENSOR_POSE: torch.zeros(1, 3)}
+        >>> ahead = torch.tensor([[20.0, 0.0, 10.0, 0.0, 0.0, 0.0]])  # driving away, seen from behind
+        >>> [round(p, 2) for p in face.h(ahead, pose)[0, :2].tolist()]   # half the length nearer
+        [18.0, 0.0]
+    """
+
+    names = keys.MEASUREMENT_NAMES
+    angular = (False,) * 4
+    context_keys = (SENSOR_POSE,)
+    context_dims = (3,)
+
+    def __init__(self, length: float = 4.5, width: float = 1.8, heading_speed: float = 0.5) -> None:
+        super().__init__()
+        for name, value in (("length", length), ("width", width), ("heading_speed", heading_speed)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"VisibleFace: {name} must be a positive number of metres (m/s for heading_speed), got {value!r}")
+        self.length, self.width, self.heading_speed = float(length), float(width), float(heading_speed)
+
+    def _geometry(self, state: Tensor, pose: Tensor):
+        """Everything h and its Jacobian share: the line of sight, the heading and the blend."""
+        d = state[..., :2] - pose[..., :2]
+        distance = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+        safe = distance > torch.finfo(state.dtype).tiny  # a point on the sensor: only padding is there
+        u = torch.where(safe, d / torch.where(safe, distance, 1.0), torch.tensor([1.0, 0.0], dtype=state.dtype, device=state.device))
+        distance = torch.where(safe, distance, 1.0)
+        v = state[..., 2:4]
+        speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+        moving = speed > torch.finfo(state.dtype).tiny
+        e = torch.where(moving, v / torch.where(moving, speed, 1.0), torch.tensor([1.0, 0.0], dtype=state.dtype, device=state.device))
+        normal = torch.stack([-e[..., 1], e[..., 0]], -1)
+        a, b = (e * u).sum(-1, keepdim=True), (normal * u).sum(-1, keepdim=True)
+        L, W = self.length, self.width
+        mean_denominator = 2.0 * (W + L) / math.pi  # E|a| = E|b| = 2/π over a uniform heading
+        v0 = self.heading_speed**2
+        weight = speed * speed / (speed * speed + v0)
+        denominator = weight * (W * a.abs() + L * b.abs()) + (1 - weight) * mean_denominator
+        return dict(u=u, distance=distance, e=e, normal=normal, a=a, b=b, speed=speed, weight=weight, v0=v0,
+                    denominator=denominator, mean_denominator=mean_denominator)
+
+    def h(self, state, context):
+        g = self._geometry(state, context[SENSOR_POSE])
+        half_area = 0.5 * self.length * self.width
+        position = state[..., :2] - half_area * g["u"] / g["denominator"]
+        return torch.cat([position, state[..., 2:4]], -1)
+
+    def jacobian(self, state, context):
+        g = self._geometry(state, context[SENSOR_POSE])
+        u, r, e, normal, a, b, D = g["u"], g["distance"], g["e"], g["normal"], g["a"], g["b"], g["denominator"]
+        L, W, k = self.length, self.width, 0.5 * self.length * self.width
+        eye = torch.eye(2, dtype=state.dtype, device=state.device)
+        outer = lambda x, y: x[..., :, None] * y[..., None, :]  # noqa: E731
+        projector = (eye - outer(u, u)) / r[..., None]  # du/dc
+        # dD/dc: the heading-weighted part through a and b (their derivatives e·du, e⊥·du).
+        da_dc = (e[..., None, :] @ projector)[..., 0, :]
+        db_dc = (normal[..., None, :] @ projector)[..., 0, :]
+        dD_dc = g["weight"] * (W * torch.sign(a) * da_dc + L * torch.sign(b) * db_dc)
+        d_position_dc = eye - k * (projector / D[..., None] - outer(u, dD_dc) / (D * D)[..., None])
+        # dD/dv: de/dv = e⊥ e⊥ᵀ / |v|, de⊥/dv = −e e⊥ᵀ / |v|, so da/dv = b e⊥ᵀ/|v|, db/dv = −a e⊥ᵀ/|v|;
+        # weight·(1/|v|) is written |v| / (|v|² + v0²), finite at rest.
+        speed, v0 = g["speed"], g["v0"]
+        weight_over_speed = speed / (speed * speed + v0)
+        d_heading_part = weight_over_speed * (W * torch.sign(a) * b - L * torch.sign(b) * a) * normal
+        heading_denominator = W * a.abs() + L * b.abs()
+        d_weight_dv = 2 * v0 * state[..., 2:4] / (speed * speed + v0) ** 2
+        dD_dv = d_heading_part + (heading_denominator - g["mean_denominator"]) * d_weight_dv
+        d_position_dv = k * outer(u, dD_dv) / (D * D)[..., None]
+        zero = state.new_zeros(*state.shape[:-1], 2, 2)
+        top = torch.cat([d_position_dc, d_position_dv, zero], -1)
+        bottom = torch.cat([zero, eye.expand_as(zero), zero], -1)
+        return torch.cat([top, bottom], -2)
+
+    def initial_state(self, z, R, context):
+        # The centre that the measured point and velocity put behind it: one fixed-point step
+        # (the offset barely changes with a centre shifted by a metre or two along u).
+        state = torch.cat([z, z.new_zeros(*z.shape[:-1], 2)], -1)
+        offset = self.h(state, context)[..., :2] - z[..., :2]
+        return torch.cat([z[..., :2] - offset, z[..., 2:]], -1), R
+
+    def extra_repr(self) -> str:
+        return f"length={self.length:g}, width={self.width:g}, heading_speed={self.heading_speed:g}"
 
 
 # The kernels and the dense path compute the default model (H = [I₄ 0]) and no other.
