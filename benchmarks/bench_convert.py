@@ -103,11 +103,13 @@ def measure(src: Path, sequences: list[str], workers: int) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", default="/tmp/kb_bench")
-    parser.add_argument("--preset", default="paper")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.5, 1.0])
+    parser.add_argument("--root", default="/tmp/kb_bench",
+                        help="folder the corpus is simulated into, once (default: %(default)s)")
+    parser.add_argument("--preset", default="paper", help="simulation preset of the corpus (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="simulation seed (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="conversion processes (default: %(default)s)")
+    parser.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.5, 1.0],
+                        help="fractions of the corpus's sequences converted, one run each (default: 0.25 0.5 1.0)")
     args = parser.parse_args(argv)
 
     from datamodules.radarscenes import RadarScenes

@@ -56,10 +56,12 @@ def training_rate(root: str, window: int, batch_size: int, batches: int) -> floa
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", help="converted dataset root (default: simulate + convert 'default')")
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--batch-size", type=int, default=32, help="windows per batch (default: %(default)s)")
     parser.add_argument("--passes", type=int, default=3, help="epochs over the training split per loader setting")
-    parser.add_argument("--train-batches", type=int, default=4)
-    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "datamodule.json")
+    parser.add_argument("--train-batches", type=int, default=4,
+                        help="KalmanNet training steps timed for the consumption rate (default: %(default)s)")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "datamodule.json",
+                        help="where the results are written (default: benchmarks/results/datamodule.json)")
     args = parser.parse_args()
     root = args.data
     if root is None:

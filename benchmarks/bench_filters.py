@@ -182,14 +182,18 @@ def spawn(*argv: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000])
-    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
-    parser.add_argument("--filters", nargs="+", default=["kf", "imm"])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
+                        help="numbers of tracks N (default: 1000 10000 100000)")
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"], help="dtypes (default: float32 float64)")
+    parser.add_argument("--filters", nargs="+", default=["kf", "imm"], help="filters: kf, imm (default: kf imm)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="timed runs per configuration, the fastest kept (default: %(default)s)")
     parser.add_argument("--filterpy-tracks", type=int, default=100, help="tracks filterpy loops over")
-    parser.add_argument("--impls", nargs="+", default=["native", "torch"], choices=["native", "torch"])
+    parser.add_argument("--impls", nargs="+", default=["native", "torch"], choices=["native", "torch"],
+                        help="paths measured: the native kernels, the torch step (default: native torch)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the torch step (compile time excluded)")
-    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "filters.json")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "filters.json",
+                        help="where the results are written (default: benchmarks/results/filters.json)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--impl", default="native", help=argparse.SUPPRESS)
     parser.add_argument("--filter", default="kf", help=argparse.SUPPRESS)

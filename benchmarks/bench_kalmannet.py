@@ -225,12 +225,14 @@ def bench(batches, points_list, steps: int, min_seconds: float, reference_style:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--batches", type=int, nargs="+", default=[32, 256])
-    parser.add_argument("--points", type=int, nargs="+", default=[1, 4])
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--min-seconds", type=float, default=3.0, help="measuring time per configuration")
-    parser.add_argument("--json", default=None, help="also write the results here")
+    parser.add_argument("--batches", type=int, nargs="+", default=[32, 256],
+                        help="batch sizes, sequences (default: 32 256)")
+    parser.add_argument("--points", type=int, nargs="+", default=[1, 4], help="points per step (default: 1 4)")
+    parser.add_argument("--steps", type=int, default=100, help="T, steps per sequence (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
+    parser.add_argument("--min-seconds", type=float, default=3.0,
+                        help="s: measuring time per configuration (default: %(default)s)")
+    parser.add_argument("--json", default=None, help="also write the results here (default: not written)")
     parser.add_argument("--no-reference-style", action="store_true", help="skip the same-run reference-style baseline")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)

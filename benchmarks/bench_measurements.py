@@ -120,10 +120,14 @@ def filterpy_rate(kind: str, seq, tracks: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10_000])
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--filterpy-tracks", type=int, default=30)
-    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "measurements.json")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10_000],
+                        help="numbers of tracks N (default: 1000 10000)")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="timed runs per configuration, the fastest kept (default: %(default)s)")
+    parser.add_argument("--filterpy-tracks", type=int, default=30,
+                        help="tracks filterpy loops over (default: %(default)s)")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "measurements.json",
+                        help="where the results are written (default: benchmarks/results/measurements.json)")
     args = parser.parse_args()
 
     from estimators.testing import random_radar_sequence

@@ -26,39 +26,61 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     sim = commands.add_parser("simulate", help="write a simulated dataset in the RadarScenes layout")
     sim.add_argument("out", help="dataset root to create")
-    sim.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                     help="corpus size: smoke (tiny, for tests), default, paper (the paper's ~5000 training "
+                          "windows) (default: %(default)s)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed of the simulation (default: %(default)s)")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
     conv = commands.add_parser("convert", help="RadarScenes layout -> Parquet windows of radar clusters")
     conv.add_argument("src", help="RadarScenes root (folder with sequences.json, or its parent)")
     conv.add_argument("dst", help="output folder")
-    conv.add_argument("--workers", type=int, default=1)
+    conv.add_argument("--workers", type=int, default=1,
+                      help="processes converting sequences in parallel (default: %(default)s)")
     conv.add_argument("--no-progress", action="store_true", help="no progress bar")
-    conv.add_argument("--window", type=int, default=100, help="K, steps per window")
-    conv.add_argument("--frame", choices=("sequence", "car"), default="sequence")
-    conv.add_argument("--tail", choices=("drop", "pad"), default="drop", help="a track's last window shorter than K")
-    conv.add_argument("--min-tail", type=int, default=10, help="with --tail pad: fewest steps of a padded window")
+    conv.add_argument("--window", type=int, default=100, help="K, steps per window (default: %(default)s)")
+    conv.add_argument("--frame", choices=("sequence", "car"), default="sequence",
+                      help="tracking frame: the sequence (world) frame, or the ego car's frame at each scan "
+                           "(default: %(default)s)")
+    conv.add_argument("--tail", choices=("drop", "pad"), default="drop",
+                      help="a track's last window shorter than K: drop it or pad it (default: %(default)s)")
+    conv.add_argument("--min-tail", type=int, default=10,
+                      help="with --tail pad: fewest steps of a padded window (default: %(default)s)")
     conv.add_argument("--point-covariance", choices=("fused", "independent"), default="fused",
                       help="fused: a step's b points together carry one fused measurement's information (each gets "
-                           "b R_fused); independent: each point counted as an independent measurement (naive)")
+                           "b R_fused); independent: each point counted as an independent measurement (naive) "
+                           "(default: %(default)s)")
     conv.add_argument("--targets", choices=("ground_truth", "centroid"), default="ground_truth",
-                      help="targets of train/validation: the object's centre where known, or the cluster centroid")
+                      help="targets of train/validation: the object's centre where known, or the cluster centroid "
+                           "(default: %(default)s)")
     conv.add_argument("--no-residual-inflation", action="store_true",
-                      help="keep the Doppler std even when a cluster's fit residuals are larger")
+                      help="keep the Doppler std even when a cluster's fit residuals are larger (default: inflate "
+                           "it to them)")
     conv.add_argument("--yaw-rate-std", type=float, default=ConvertOptions.yaw_rate_std,
-                      help="rad/s: target yaw-rate prior for the velocity covariance's rotation term")
+                      help="rad/s: target yaw-rate prior for the velocity covariance's rotation term, 0: none "
+                           "(default: %(default)s)")
     conv.add_argument("--doppler-spread-std", type=float, default=ConvertOptions.doppler_spread_std,
-                      help="m/s: Doppler noise floor of clusters too small to show their spread (wheels, rotation)")
+                      help="m/s: Doppler noise floor of clusters too small to show their spread (wheels, rotation) "
+                           "(default: %(default)s)")
     conv.add_argument("--extent", type=float, nargs=2, default=ConvertOptions.extent, metavar=("LENGTH", "WIDTH"),
-                      help="m: object size for the contour-offset term of the position covariance (0 0: none)")
-    conv.add_argument("--sequence", action="append", dest="sequences", help="convert only this sequence (repeatable)")
-    conv.add_argument("--ground-truth", dest="ground_truth_dir", help="folder of <sequence>.parquet ground truth")
+                      help="m: object size for the contour-offset term of the position covariance, 0 0: none "
+                           f"(default: {ConvertOptions.extent[0]} {ConvertOptions.extent[1]})")
+    conv.add_argument("--sequence", action="append", dest="sequences",
+                      help="convert only this sequence (repeatable; default: all)")
+    conv.add_argument("--ground-truth", dest="ground_truth_dir",
+                      help="folder of <sequence>.parquet ground truth (default: ground_truth/ beside or inside SRC, "
+                           "if present)")
     noise = RadarNoise()
-    conv.add_argument("--range-std", type=float, help=f"m (default: simulator's record, else {noise.range_std})")
-    conv.add_argument("--azimuth-std-boresight", type=float, help="rad")
-    conv.add_argument("--azimuth-std-edge", type=float, help="rad")
-    conv.add_argument("--doppler-std", type=float, help="m/s")
-    conv.add_argument("--unobserved-velocity-std", type=float, help="m/s")
+    recorded = "default: the simulator's record, else"
+    conv.add_argument("--range-std", type=float, help=f"m: range noise std ({recorded} {noise.range_std})")
+    conv.add_argument("--azimuth-std-boresight", type=float,
+                      help=f"rad: azimuth noise std at boresight ({recorded} {noise.azimuth_std_boresight:.4g})")
+    conv.add_argument("--azimuth-std-edge", type=float,
+                      help=f"rad: azimuth noise std at the field of view's edge ({recorded} "
+                           f"{noise.azimuth_std_edge:.4g})")
+    conv.add_argument("--doppler-std", type=float, help=f"m/s: Doppler noise std ({recorded} {noise.doppler_std})")
+    conv.add_argument("--unobserved-velocity-std", type=float,
+                      help=f"m/s: std of a velocity direction the Doppler values cannot observe ({recorded} "
+                           f"{noise.unobserved_velocity_std})")
     return parser
 
 

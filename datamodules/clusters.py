@@ -337,7 +337,8 @@ class RadarClusterDataModule(L.LightningDataModule):
         preset: simulation preset for generation (``smoke``, ``default``, ``paper``).
         raw_path: where generation writes the RadarScenes layout (default ``<path>-raw``).
         convert_workers: processes for the conversion.
-        train_split, val_split: split names for fit.
+        train_split: the split ``fit`` trains on.
+        val_split: the split ``fit`` validates on each epoch, and ``validate`` evaluates.
         test_splits: the splits ``test`` evaluates, one dataloader each.
         predict_split: the split ``predict`` writes estimates for.
         pin_memory: pin batches for fast host-to-GPU copies.

@@ -28,12 +28,18 @@ COMMANDS = {
     "test": "test metrics on validation, eight and follow (LightningCLI, like fit)",
     "predict": "estimates to Parquet (LightningCLI, like fit)",
 }
+OPTIONS = {
+    "--version": "print the installed version and exit",
+    "--help": "print this list and exit (kalmanbench COMMAND --help: that command's options)",
+}
 
 
 def usage() -> str:
     width = max(map(len, COMMANDS))
     lines = ["usage: kalmanbench [--version] [--help] COMMAND ...", "", "commands:"]
     lines += [f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()]
+    width = max(map(len, OPTIONS))
+    lines += ["", "options:"] + [f"  {name:<{width}}  {text}" for name, text in OPTIONS.items()]
     return "\n".join(lines)
 
 
