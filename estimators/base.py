@@ -19,7 +19,7 @@ from torch import Tensor
 from torchrl.data import Composite
 
 from estimators import keys, linalg
-from estimators.validation import check_step_inputs
+from estimators.validation import check_carried_state, check_step_inputs
 
 
 class Estimator(TensorDictModuleBase):
@@ -143,8 +143,11 @@ class Estimator(TensorDictModuleBase):
         its first step must start every track."""
         if self.validate:
             check_step_inputs(sequence, measurement=getattr(self, "measurement", None))
-            if state is None and not sequence.get(keys.IS_INIT)[..., 0, 0].all():
+            continues = ~sequence.get(keys.IS_INIT)[..., 0, 0]
+            if state is None and continues.any():
                 raise ValueError(f"key {keys.IS_INIT!r}: the first step must start every track (or pass state)")
+            if state is not None:
+                check_carried_state(state, self.state_keys, continues)
 
     def _flat_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None):
         """A (validated) ``[*B, T]`` sequence's step inputs flat ``[N, T, ...]``, the carried

@@ -94,5 +94,46 @@ def check_step_inputs(td: TensorDictBase, state_keys: Sequence = (), measurement
             if td.get(key, None) is None:
                 _fail(key, "missing: a track continues (is_init false) but the estimator's state from "
                       "the previous step is absent; start every track with is_init true, or use rollout()")
+        check_carried_state(td, state_keys, continues)
     if starts.any() and not mask[starts].any(-1).all():
         _fail(keys.MEASUREMENT_MASK, "a step with is_init true has no real point to start the track from")
+
+
+# Carried state entries that are covariances (symmetric positive definite per track and
+# model) and mode probabilities (in [0, 1], summing to one per track).
+COVARIANCE_STATE_KEYS = (keys.POSTERIOR_COVARIANCE, keys.IMM_COVARIANCE)
+PROBABILITY_STATE_KEYS = (keys.IMM_PROBABILITIES,)
+
+
+def check_carried_state(state, state_keys: Sequence, continues: torch.Tensor) -> None:
+    """Raise ``ValueError`` naming the key if the state a step continues from is unusable.
+
+    ``state`` holds the estimator's recurrent ``state_keys`` (a tensordict or a mapping),
+    ``[*B, ...]``; ``continues`` ``[*B]`` marks the tracks that read it (is_init false). On
+    those: every entry finite; a covariance symmetric (relative tolerance 1e-4: float32's
+    symmetrised products) and positive definite (factored in float64, so a float32 covariance
+    the filter's float64 repair made is accepted); mode probabilities in [0, 1] summing to 1.
+    A track that turns NaN from a bad carried state would otherwise do so silently.
+    """
+    batch = tuple(continues.shape)
+    for key in state_keys:
+        value = state.get(key, None)
+        if value is None:
+            continue
+        if tuple(value.shape[:len(batch)]) != batch:
+            _fail(key, f"carried state of shape {tuple(value.shape)}, expected the step's batch {batch} first")
+        used = value[continues]
+        if not used.numel():
+            continue
+        if not torch.isfinite(used).all():
+            _fail(key, "non-finite carried state on a track that continues (is_init false)")
+        if key in COVARIANCE_STATE_KEYS:
+            scale = used.abs().amax().item()
+            if not _symmetric(used, rtol=1e-4, atol=1e-6 * scale):
+                _fail(key, "carried covariance not symmetric on a track that continues; expected a covariance")
+            if (torch.linalg.cholesky_ex(used.double()).info != 0).any():
+                _fail(key, "carried covariance not positive definite on a track that continues; expected a covariance")
+        if key in PROBABILITY_STATE_KEYS:
+            tolerance = 1e-3 if used.dtype == torch.float32 else 1e-8
+            if (used < -tolerance).any() or (used > 1 + tolerance).any() or ((used.sum(-1) - 1).abs() > tolerance).any():
+                _fail(key, "carried mode probabilities outside [0, 1] or not summing to 1 on a track that continues")

@@ -112,3 +112,72 @@ def test_transition_matrix(transition, message):
 def test_validation_can_be_switched_off():
     step = _step(DT=lambda old: _set(old, 2, -1.0))
     KalmanFilter(validate=False)(step)  # the hot path trusts its input
+
+
+# The carried state (scan by scan in the step's tensordict, or rollout's ``state=``) is checked
+# like the step inputs, on the tracks that read it.
+
+def _nan_first(x):
+    x = x.clone()
+    x.view(-1)[0] = float("nan")
+    return x
+
+
+def _asymmetric(P):
+    P = P.clone()
+    P[..., 0, 1] += 1.0
+    return P
+
+
+def _indefinite(P):
+    return P - 2 * torch.linalg.eigvalsh(P)[..., -1:, None] * torch.eye(6)
+
+
+CARRIED = [
+    ("KF", "POSTERIOR_STATE", _nan_first, "non-finite carried state"),
+    ("KF", "POSTERIOR_COVARIANCE", _nan_first, "non-finite carried state"),
+    ("KF", "POSTERIOR_COVARIANCE", _asymmetric, "not symmetric"),
+    ("KF", "POSTERIOR_COVARIANCE", _indefinite, "not positive definite"),
+    ("IMM", "IMM_COVARIANCE", _indefinite, "not positive definite"),
+    ("IMM", "IMM_PROBABILITIES", lambda p: p * 2, "probabilities"),
+]
+
+
+def _carried(kind: str):
+    estimator = KalmanFilter() if kind == "KF" else IMM()
+    seq = random_sequence(batch=3, steps=4, n_points=2, seed=1)
+    with torch.no_grad():
+        state = estimator(seq[:, 0].select(*keys.STEP_INPUT_KEYS)).select(*estimator.state_keys)
+    return estimator, seq, state
+
+
+@pytest.mark.parametrize("kind, key, corrupt, message", CARRIED, ids=[f"{k}-{c.__name__.strip('_')}-{key}" for k, key, c, _ in CARRIED])
+def test_a_bad_carried_state_is_named_scan_by_scan_and_in_rollout(kind, key, corrupt, message):
+    from estimators import rollout
+
+    estimator, seq, state = _carried(kind)
+    key = getattr(keys, key)
+    state.set(key, corrupt(state.get(key)))
+    pattern = rf"{key!r}".replace("(", r"\(").replace(")", r"\)") + f".*{message}"
+    with pytest.raises(ValueError, match=pattern):
+        estimator(seq[:, 1].select(*keys.STEP_INPUT_KEYS).update(state))
+    with pytest.raises(ValueError, match=pattern):
+        rollout(estimator, seq[:, 1:], state=state)
+    # A track that starts afresh does not read the state: no error for it.
+    fresh = seq[:, 1].select(*keys.STEP_INPUT_KEYS).update(state)
+    fresh.set(keys.IS_INIT, torch.ones_like(fresh.get(keys.IS_INIT)))
+    fresh.set(keys.MEASUREMENT_MASK, torch.ones_like(fresh.get(keys.MEASUREMENT_MASK)))
+    estimator(fresh)
+    # Off for speed with the other checks.
+    type(estimator)(validate=False)(seq[:, 1].select(*keys.STEP_INPUT_KEYS).update(state))
+
+
+def test_a_healthy_carried_state_passes_in_float32_and_float64():
+    for dtype in (torch.float32, torch.float64):
+        for kind in ("KF", "IMM"):
+            estimator, seq, state = _carried(kind)
+            estimator = estimator.to(dtype)
+            seq = seq.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+            with torch.no_grad():
+                state = estimator(seq[:, 0].select(*keys.STEP_INPUT_KEYS)).select(*estimator.state_keys)
+                estimator(seq[:, 1].select(*keys.STEP_INPUT_KEYS).update(state))
