@@ -5,7 +5,8 @@
 * ``"native"``: the fused kernels of :mod:`estimators.native` (``torch.ops.kalmanbench``).
 
 A kernel, and the dense differentiable path of :mod:`estimators.dense`, computes the
-equations of one class. Each such class is registered here with the methods that hold those
+equations of one class. Each such class is registered (:func:`register`, kept in
+:mod:`estimators.registry` and importable from here) with the methods that hold those
 equations. An object is served by the nearest registered class in its method resolution
 order whose equation methods it has not overridden: a subclass that adds logging or a
 property keeps the kernel, a subclass that overrides ``step`` or ``predict_entries`` (the
@@ -29,45 +30,12 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import Tensor
 
+from estimators import native
+# The registry lives below this module and the operators' loader; its names are this module's too.
+from estimators.registry import _REGISTRY, implementation, implementation_class, register  # noqa: F401
+
 EAGER, COMPILED, NATIVE = "eager", "compiled", "native"
 BACKENDS = (EAGER, COMPILED, NATIVE)
-
-# class -> (the class whose equations its kernel computes, the methods holding them)
-_REGISTRY: dict[type, tuple[type, tuple[str, ...]]] = {}
-
-
-def register(cls: type, equations: Iterable[str] = ()) -> type:
-    """Declare that a kernel (and the dense path) computes ``cls``'s equations.
-
-    Args:
-        cls: an estimator, gain network or motion model class.
-        equations: the methods whose arithmetic the kernel replaces; a subclass overriding
-            any of them is no longer served by ``cls``'s kernel. Empty for a subclass whose
-            overrides are equivalent: it joins its nearest registered base's kernel.
-    """
-    if equations:
-        _REGISTRY[cls] = (cls, tuple(equations))
-        return cls
-    base = next((b for b in cls.__mro__[1:] if b in _REGISTRY), None)
-    if base is None:
-        raise ValueError(f"{cls.__name__}: no registered base class to join; give its equation methods")
-    _REGISTRY[cls] = _REGISTRY[base]
-    return cls
-
-
-def implementation_class(cls: type) -> type | None:
-    """The class whose kernel computes ``cls``'s equations, or None."""
-    for base in cls.__mro__:
-        if base in _REGISTRY:
-            kernel_class, equations = _REGISTRY[base]
-            # An overridden equation method: the nearest registered base no longer applies.
-            return kernel_class if all(getattr(cls, name) is getattr(base, name) for name in equations) else None
-    return None
-
-
-def implementation(obj) -> type | None:
-    """:func:`implementation_class` of ``obj``'s class."""
-    return implementation_class(type(obj))
 
 
 def needs_gradient(tensors: Iterable[Tensor], parameters: Iterable[Tensor] = ()) -> bool:
@@ -78,8 +46,6 @@ def needs_gradient(tensors: Iterable[Tensor], parameters: Iterable[Tensor] = ())
 def kernel_accepts(tensors: Sequence[Tensor]) -> bool:
     """Whether the kernels can read these tensors: on the CPU, one float dtype (float32 or
     float64), not empty, not fake (tracing), and the kernels built."""
-    from estimators import native
-
     if not tensors or tensors[0].dtype not in (torch.float32, torch.float64) or tensors[0].numel() == 0:
         return False
     dtype = tensors[0].dtype
@@ -88,6 +54,15 @@ def kernel_accepts(tensors: Sequence[Tensor]) -> bool:
     if any(isinstance(t, torch._subclasses.FakeTensor) for t in tensors) or torch.compiler.is_compiling():
         return False  # tracing takes the reference, which torch.compile and torch.export see through
     return native.available()
+
+
+def recursion_serves(transition: Tensor) -> bool:
+    """Whether the recursion operator (:mod:`estimators.native_recursion`) runs this call (``F``
+    ``[N, T, r, 6, 6]``): built, on the CPU, at most :data:`~estimators.native.MAX_MODELS`
+    models, and no gradient needed for ``F`` (the adjoint gives none: ``F`` depends on ``dt``
+    and fixed turn rates only)."""
+    return (transition.device.type == "cpu" and transition.shape[2] <= native.MAX_MODELS
+            and not (torch.is_grad_enabled() and transition.requires_grad) and native.available())
 
 
 def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (), parameters: Sequence[Tensor] = (),

@@ -23,10 +23,10 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import keys, native_recursion
-from estimators.native import all_known
+from estimators import backends, keys, native_recursion
+from estimators.initial import initial_estimate
 from estimators.linalg import Unfactorable, fused_measurement
-from estimators.kalman import initial_estimate
+from estimators.native import all_known
 
 N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
@@ -210,7 +210,7 @@ def _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask,
     process_noise = torch.stack([m.process_noise(safe_dt) for m in models], 2)
     inputs = (transition_matrix.to(dtype), initial_probabilities.to(dtype), fused_z.to(dtype), fused_R.to(dtype), any_point,
               is_init, init_state, init_cov, transition, process_noise, carry)
-    if native and native_recursion.serves(transition):
+    if native and backends.recursion_serves(transition):
         return native_recursion.recursion(*inputs), updates, z, R
     return recursion(*inputs), updates, z, R
 

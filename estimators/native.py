@@ -65,7 +65,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from estimators import keys
+from estimators import keys, native_kalmannet, native_recursion
+from estimators.registry import implementation
 
 KERNELS = Path(__file__).with_name("kernels")
 SOURCES = tuple(KERNELS / name for name in ("ops.cpp", "filters.cpp", "recursion.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"))
@@ -215,19 +216,15 @@ def _register_fakes() -> None:
         out = filter_outputs(z, kinds, transition, (z.shape[1],))
         return [t if not keep or k else t.narrow(0, 0, 0) for t, k in zip(out, keep or [True] * len(out))]
 
-    from estimators import native_kalmannet, native_recursion
-
     native_kalmannet.register()
     native_recursion.register()
 
 
 def model_kind(model) -> int | None:
-    """The kernel's code for a motion model (:mod:`estimators.backends` decides which class's
-    equations it has), or None."""
-    from estimators import backends
-
-    implementation = backends.implementation(model)
-    return None if implementation is None else KINDS.get(implementation.__name__)
+    """The kernel's code for a motion model (the registry of :mod:`estimators.registry`, which
+    :mod:`estimators.backends` decides by, says which class's equations it has), or None."""
+    kernel_class = implementation(model)
+    return None if kernel_class is None else KINDS.get(kernel_class.__name__)
 
 
 def flat(t: Tensor, batch: int, *shape: int) -> Tensor:

@@ -27,16 +27,6 @@ from estimators.linalg import Unfactorable
 OUTPUTS = ("c_bar", "prior_states", "prior_covs", "probs", "states", "covs")
 
 
-def serves(transition: Tensor) -> bool:
-    """Whether the operator runs this call (``F`` ``[N, T, r, 6, 6]``): built, on the CPU, at most
-    :data:`~estimators.native.MAX_MODELS` models, and no gradient needed for ``F`` (the adjoint
-    gives none: ``F`` depends on ``dt`` and fixed turn rates only)."""
-    from estimators import native
-
-    return (transition.device.type == "cpu" and transition.shape[2] <= native.MAX_MODELS
-            and not (torch.is_grad_enabled() and transition.requires_grad) and native.available())
-
-
 def recursion(transition_matrix: Tensor, initial_probabilities: Tensor, z: Tensor, R: Tensor, valid: Tensor, is_init: Tensor,
               init_state: Tensor, init_cov: Tensor, transition: Tensor, process_noise: Tensor,
               carry: tuple[Tensor, Tensor, Tensor] | None = None) -> dict[str, Tensor]:

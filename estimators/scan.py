@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from estimators import dense, kalman, keys  # kalman imports this module: its names are read at run time
+from estimators import dense, keys
+from estimators.initial import initial_estimate
 from estimators.linalg import Unfactorable, point_information
 
 N_OBS = keys.MEASUREMENT_DIM
@@ -134,7 +135,7 @@ def run_kf(model, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tenso
     wanted = set(keys.COMMON_OUTPUT_KEYS if wanted is None else wanted)
     dtype = z.dtype
     z, R, dt, carry, control, start_acceleration = dense.widened(z, R, dt, carry, control, start_acceleration)
-    init_state, init_cov, used = kalman.initial_estimate(z, R, mask, initial_acceleration_variance)
+    init_state, init_cov, used = initial_estimate(z, R, mask, initial_acceleration_variance)
     if start_acceleration is not None:
         init_state = torch.cat([init_state[..., :keys.ACCELERATION.start], start_acceleration], -1)
     updates = mask & ~(used & is_init[..., None])

@@ -14,11 +14,9 @@ import sys
 import time
 from pathlib import Path
 
+from recipes.errors import USER_ERRORS, run_reporting_user_errors  # noqa: F401  (USER_ERRORS: importable from here too)
+
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
-# What a user can cause and fix: bad values, missing or unreadable files, a full or read-only
-# disk. Each is one line without a traceback (KALMANBENCH_DEBUG=1 shows it); anything else is
-# a bug and keeps its traceback.
-USER_ERRORS = (ValueError, OSError, KeyError)
 # One line each; `kalmanbench --help` prints these without importing Lightning (it is slow to load).
 COMMANDS = {
     "study": "the whole study: data, training, evaluation, report (kalmanbench study --help)",
@@ -240,18 +238,6 @@ def _keep(path: Path, text: str) -> None:
     except OSError:
         with contextlib.suppress(OSError):
             temporary.unlink(missing_ok=True)
-
-
-def run_reporting_user_errors(command: str, work) -> int:
-    """Run ``work``; a user's error (:data:`USER_ERRORS`) becomes one line and exit status 1."""
-    try:
-        work()
-    except USER_ERRORS as err:
-        if os.environ.get("KALMANBENCH_DEBUG"):
-            raise
-        print(f"kalmanbench {command}: error: {err}", file=sys.stderr)
-        return 1
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
