@@ -16,7 +16,7 @@ import sys
 import time
 
 from datamodules.convert import ConvertOptions, convert_dataset
-from datamodules.layout import RadarNoise
+from datamodules.layout import SEQUENCE_CATEGORIES, RadarNoise
 from datamodules.radarscenes import RadarScenesFormatError
 from datamodules.simulate import PRESETS, simulate_dataset
 
@@ -44,7 +44,14 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--tail", choices=("drop", "pad"), default="drop",
                       help="a track's last window shorter than K: drop it or pad it (default: %(default)s)")
     conv.add_argument("--min-tail", type=int, default=10,
-                      help="with --tail pad: fewest steps of a padded window (default: %(default)s)")
+                      help="with --tail pad or --pad-split: fewest steps of a padded window (default: %(default)s)")
+    conv.add_argument("--pad-split", action="append", dest="pad_splits", choices=SEQUENCE_CATEGORIES, default=None,
+                      help="pad this split's short tails whatever --tail says (repeatable; the study pads test, eight "
+                           "and follow) (default: none)")
+    conv.add_argument("--test-from-validation", action="store_true",
+                      help="for a source without test sequences (real RadarScenes): convert every other validation "
+                           "sequence in natural name order (the 2nd, 4th, ...) into the held-out test split "
+                           "(default: each sequence's category)")
     conv.add_argument("--point-covariance", choices=("fused", "independent"), default="fused",
                       help="fused: a step's b points together carry one fused measurement's information (each gets "
                            "b R_fused); independent: each point counted as an independent measurement (naive) "
@@ -103,6 +110,7 @@ def main(argv: list[str], started: float | None = None) -> int:
             point_covariance=args.point_covariance, inflate_with_residuals=not args.no_residual_inflation,
             yaw_rate_std=args.yaw_rate_std, doppler_spread_std=args.doppler_spread_std, extent=tuple(args.extent), targets=args.targets,
             sequences=args.sequences, ground_truth_dir=args.ground_truth_dir, progress=not args.no_progress,
+            pad_splits=tuple(args.pad_splits or ()), test_from_validation=args.test_from_validation,
         )
         elapsed = time.perf_counter() - start
         points = manifest["points"]

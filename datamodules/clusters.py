@@ -38,6 +38,9 @@ MEASUREMENT_COLUMNS = {
         "R": (keys.MEASUREMENT_R, (schema.MAX_POINTS, schema.MEASUREMENT_DIM, schema.MEASUREMENT_DIM)),
         "point_mask": (keys.MEASUREMENT_MASK, (schema.MAX_POINTS,)),
         "velocity_rank": (keys.MEASUREMENT_VELOCITY_RANK, ()),
+        # The detecting radar's pose, for models of where on the object the point lies
+        # (VisibleFace): a step is one radar's scan, so every point has its first detection's.
+        "sensor_pose": (keys.MEASUREMENT_SENSOR_POSE, (schema.MAX_POINTS, schema.SENSOR_POSE_DIM)),
     },
     "detections": {
         "detection_z": (keys.MEASUREMENT_Z, (schema.MAX_POINTS, schema.DETECTION_DIM)),
@@ -171,7 +174,10 @@ def as_tensordict(columns: dict[str, np.ndarray], batch_size: tuple[int, int], d
     small integers widened to int64), with the ``measurement`` form's columns as the measurement."""
     fields = {}
     for name, (key, shape) in columns_for(measurement).items():
-        tensor = torch.from_numpy(np.ascontiguousarray(columns[name].reshape(tuple(batch_size) + shape)))
+        array = columns[name].reshape(tuple(batch_size) + shape)
+        if measurement == "cartesian" and name == "sensor_pose":
+            array = np.broadcast_to(array[..., :1, :], array.shape)  # the scan's radar for every point, the mean's too
+        tensor = torch.from_numpy(np.ascontiguousarray(array))
         if name in FLOAT_COLUMNS:
             tensor = tensor.to(dtype)
         elif tensor.dtype in (torch.int8, torch.int16, torch.int32):
@@ -197,7 +203,7 @@ class ClusterWindows(IterableDataset):
 
     Args:
         root: the converted dataset (local path or URI).
-        split: ``train``, ``validation``, ``eight`` or ``follow``.
+        split: ``train``, ``validation``, ``test``, ``eight`` or ``follow``.
         window: K, from the manifest.
         batch_size: windows per batch.
         shuffle: shuffle file order (per epoch) and windows (buffer); training only.
@@ -486,26 +492,46 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
         >>> tracks.batch_size                                 # doctest: +SKIP
         torch.Size([1, 1900])
     """
-    fs, _ = filesystem(root)
+    return joined_continuous_tracks([(root, split)], dtype, gap_dt, measurement)[0]
+
+
+def joined_continuous_tracks(sources: Sequence[tuple[str, str]], dtype: torch.dtype = torch.float32, gap_dt: float = 0.05,
+                             measurement: str = "cartesian") -> tuple[TensorDict, np.ndarray]:
+    """The continuous tracks (:func:`continuous_tracks`) of several ``(root, split)`` sources in
+    one ``[n_tracks, T_max]`` batch, so that a step-by-step estimator rolls them all out in one
+    pass: returns ``(tracks, source)``, ``source[i]`` the index in ``sources`` of row ``i``.
+    Rows are ordered by source, then as :func:`continuous_tracks` orders them.
+
+    Example:
+        >>> tracks, source = joined_continuous_tracks([("a", "eight"), ("b", "eight")])  # doctest: +SKIP
+        >>> source                                                                       # doctest: +SKIP
+        array([0, 1])
+    """
     wanted = columns_for(measurement)
     parts = []
-    for file in split_files(root, split):
-        with fs.open_input_file(file) as f:
-            table = pq.read_table(f, columns=[*wanted, "sequence", "track_id"])
-        arrays = schema.as_arrays(table)
-        track = np.char.add(np.asarray(arrays.pop("sequence"), dtype=str), np.char.add("/", np.asarray(arrays.pop("track_id"), dtype=str)))
-        real = arrays["step_mask"]
-        parts.append(({k: v[real] for k, v in arrays.items()}, track[real]))
-    if not parts:
-        raise FileNotFoundError(f"{root}/{split}: split {split!r} has no Parquet files")
+    for number, (root, split) in enumerate(sources):
+        fs, _ = filesystem(root)
+        files = split_files(root, split)
+        if not files:
+            raise FileNotFoundError(f"{root}/{split}: split {split!r} has no Parquet files")
+        for file in files:
+            with fs.open_input_file(file) as f:
+                table = pq.read_table(f, columns=[*wanted, "sequence", "track_id"])
+            arrays = schema.as_arrays(table)
+            track = np.char.add(np.asarray(arrays.pop("sequence"), dtype=str), np.char.add("/", np.asarray(arrays.pop("track_id"), dtype=str)))
+            real = arrays["step_mask"]
+            parts.append(({k: v[real] for k, v in arrays.items()}, track[real], number))
     arrays = {k: np.concatenate([p[0][k] for p in parts]) for k in parts[0][0]}
     track = np.concatenate([p[1] for p in parts])
-    names, index = np.unique(track, return_inverse=True)
+    owner = np.concatenate([np.full(len(p[1]), p[2]) for p in parts])
+    # (source, track name) -> one row; np.unique sorts the pairs by source first.
+    _, first, index = np.unique(np.rec.fromarrays([owner, track]), return_index=True, return_inverse=True)
+    index = index.reshape(-1)
     order = np.lexsort((arrays["timestamp"], index))
     arrays, index = {k: v[order] for k, v in arrays.items()}, index[order]
-    lengths = np.bincount(index, minlength=len(names))
+    lengths = np.bincount(index, minlength=len(first))
     position = np.arange(len(index)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    n, steps = len(names), int(lengths.max())
+    n, steps = len(first), int(lengths.max())
     columns = {}
     for name in wanted:
         value = arrays[name]
@@ -519,4 +545,4 @@ def continuous_tracks(root: str, split: str, dtype: torch.dtype = torch.float32,
     dt[:, 0] = 0.0
     columns["dt"] = dt
     columns["is_init"] = np.broadcast_to(np.arange(steps)[None, :] == 0, (n, steps)).copy()  # writable for torch
-    return as_tensordict(columns, (n, steps), dtype, measurement)
+    return as_tensordict(columns, (n, steps), dtype, measurement), owner[first]

@@ -23,7 +23,15 @@ Per sequence (in parallel over sequences, one sequence in memory per worker):
    the 100 Hz samples at the scan timestamp), else the cluster centroid (position only);
    ``targets="centroid"`` uses the centroid on train and validation even where truth exists;
 6. windows of K consecutive scans of a track; a shorter tail is dropped (``tail="drop"``)
-   or padded to K with ``step_mask = False`` (``tail="pad"``, if >= ``min_tail`` steps).
+   or padded to K with ``step_mask = False`` (``tail="pad"``, if >= ``min_tail`` steps);
+   ``pad_splits`` pads the tails of those splits whatever ``tail`` says (the study pads
+   its held-out splits, so their short tracks and tails count, and trains on whole windows).
+
+A sequence's split is its sequences.json category. A real RadarScenes copy has only
+``train`` and ``validation``: with ``test_from_validation`` the held-out ``test`` split is
+made from every other validation sequence in natural name order (the 2nd, 4th, ...;
+``sequence_2`` before ``sequence_10``), the others stay ``validation``
+(:func:`sequence_splits`).
 
 Each sequence becomes ``<dst>/<split>/<sequence>.parquet``, written under a temporary
 name and renamed; its counts and the conversion parameters ride in the file's metadata,
@@ -62,7 +70,7 @@ from datamodules.selection import MAX_POINTS, doppler_velocity, select_points
 WINDOW_ID_STRIDE = 1 << 24  # window_id = sequence_index * stride + window number in sequence
 _READ_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated", "x_cc", "y_cc",
                 "x_seq", "y_seq", "track_id", "label_id")
-CENTROID_SPLITS = ("train", "validation")  # the splits that targets="centroid" applies to
+CENTROID_SPLITS = ("train", "validation", "test")  # the splits that targets="centroid" applies to
 # Why a radar row is not kept, in the order the reasons are tried (each row counts once):
 # nan: a non-finite value in a field read (the reader skips those rows); not_in_scene: no
 # scene's radar_indices covers it; implausible: a value outside its physical bounds
@@ -141,6 +149,13 @@ class ConvertOptions:
     # the source has it) or "centroid" (the cluster's mean detection, position only, as real
     # RadarScenes allows). Other splits (the test drives) keep their ground truth.
     targets: str = "ground_truth"
+    # Splits whose last window shorter than K is padded (as with tail="pad", if it has at
+    # least min_tail steps) whatever `tail` says: the study keeps the short tracks and tails
+    # of what it evaluates on, and trains on whole windows.
+    pad_splits: tuple[str, ...] = ()
+    # A source without test sequences (real RadarScenes): every other validation sequence in
+    # natural name order (the 2nd, 4th, ...) becomes the test split (see sequence_splits).
+    test_from_validation: bool = False
 
     @property
     def offset_variance(self) -> float:
@@ -172,12 +187,16 @@ class ConvertOptions:
             raise ValueError(f"extent must be (length, width) >= 0 in metres, got {self.extent}")
         if not 1 <= self.min_tail <= self.window:
             raise ValueError(f"min_tail must be within 1..window, got {self.min_tail}")
+        unknown = [split for split in self.pad_splits if split not in schema.SPLITS]
+        if isinstance(self.pad_splits, str) or unknown:
+            raise ValueError(f"pad_splits must be a tuple of split names {list(schema.SPLITS)}, got {self.pad_splits!r}")
 
     def to_dict(self) -> dict:
         out = asdict(self)
         out["noise"] = self.noise.to_dict()
         out["labels"] = list(self.labels)
         out["extent"] = list(self.extent)
+        out["pad_splits"] = list(self.pad_splits)
         return out
 
     def fingerprint(self) -> str:
@@ -188,6 +207,33 @@ class ConvertOptions:
 def split_of(category: str) -> str:
     """The Parquet split of a sequences.json category (one of layout.SEQUENCE_CATEGORIES: its own name)."""
     return "".join(ch if ch.isalnum() or ch in "_-" else "_" for ch in category) or "unknown"
+
+
+def sequence_splits(dataset: RadarScenes, test_from_validation: bool = False) -> dict[str, str]:
+    """The split of every sequence of ``dataset``: its category's (:func:`split_of`).
+
+    With ``test_from_validation`` (a source without test sequences, as real RadarScenes):
+    the validation sequences in natural name order alternate, the 1st, 3rd, ... staying
+    ``validation`` and the 2nd, 4th, ... becoming ``test``, so the two are disjoint by
+    sequence and the rule depends on the names alone (a ``sequences=`` subset converts
+    each sequence into the same split as the whole source does).
+
+    Raises:
+        ValueError: ``test_from_validation`` and the source has test sequences already, or
+            fewer than two validation sequences (one could not be both).
+    """
+    splits = {name: split_of(category) for name, category in dataset.sequences.items()}
+    if not test_from_validation:
+        return splits
+    if "test" in splits.values():
+        raise ValueError(f"{dataset.root / layout.SEQUENCES_JSON}: has test sequences already; "
+                         "test_from_validation is for a source without them (real RadarScenes)")
+    validation = dataset.sequence_names(["validation"])
+    if len(validation) < 2:
+        raise ValueError(f"{dataset.root / layout.SEQUENCES_JSON}: test_from_validation needs at least two validation "
+                         f"sequences to split into validation and test, found {validation}")
+    splits.update({name: "test" for name in validation[1::2]})
+    return splits
 
 
 def _ground_truth(path, frame_tracks: np.ndarray):
@@ -356,7 +402,7 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     # float32 as stored: only the few candidate rows are promoted to float64 below.
     seq = dataset.read_sequence(name, fields=_READ_FIELDS, float_dtype=np.float32)
     radar = seq.radar
-    split = split_of(seq.category)
+    split = sequence_splits(dataset, options.test_from_validation)[name]
     usable, checked, notes = _check_inputs(dataset, seq, name)
     label, track = radar["label_id"], radar["track_id"]
     vehicle = np.isin(label, np.array(options.labels, dtype=label.dtype))
@@ -493,7 +539,7 @@ def convert_sequence(dataset: RadarScenes, name: str, sequence_index: int, optio
     track_first = np.searchsorted(c_track, np.arange(len(track_names)))
     track_len = np.bincount(c_track, minlength=len(track_names))
     pos = np.arange(n_clusters) - track_first[c_track]
-    if options.tail == "drop":
+    if options.tail == "drop" and split not in options.pad_splits:
         n_win = track_len // K
     else:
         n_win = track_len // K + (track_len % K >= options.min_tail)
@@ -634,7 +680,7 @@ def _finished_stats(path: Path, fingerprint: str):
 def _convert_one(job):
     root, gt_dir, dst, name, index, options = job
     dataset = RadarScenes(root, ground_truth_dir=gt_dir)
-    split = split_of(dataset.sequences[name])
+    split = sequence_splits(dataset, options.test_from_validation)[name]
     path = _sequence_file(Path(dst), split, name)
     if path.is_file():
         return _finished_stats(path, options.fingerprint())
@@ -663,7 +709,7 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
                     inflate_with_residuals: bool = True, yaw_rate_std: float = ConvertOptions.yaw_rate_std,
                     doppler_spread_std: float = ConvertOptions.doppler_spread_std,
                     extent: tuple[float, float] = ConvertOptions.extent, targets: str = "ground_truth", sequences=None,
-                    ground_truth_dir=None, progress: bool = False) -> dict:
+                    ground_truth_dir=None, progress: bool = False, pad_splits=(), test_from_validation: bool = False) -> dict:
     """Convert a RadarScenes-layout dataset to Parquet windows; returns the manifest.
 
     Resumable: finished sequence files are skipped (their counts are read back), so an
@@ -687,9 +733,13 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
             position covariance (see :class:`ConvertOptions`); ``(0, 0)`` disables it.
         doppler_spread_std: Doppler noise floor (m/s) of clusters too small to show their
             spread (see :class:`ConvertOptions`); 0 uses the sensor's Doppler noise alone.
-        targets: ``ground_truth`` or ``centroid`` targets on train and validation.
+        targets: ``ground_truth`` or ``centroid`` targets on train, validation and test.
         sequences: restrict to these sequence names (default all).
         progress: show a progress bar over the sequences.
+        pad_splits: splits whose short tails are padded whatever ``tail`` says (see
+            :class:`ConvertOptions`).
+        test_from_validation: for a source without test sequences, make the test split from
+            every other validation sequence (:func:`sequence_splits`).
 
     Example:
         >>> manifest = convert_dataset("RadarScenes", "clusters", workers=2)  # doctest: +SKIP
@@ -698,8 +748,9 @@ def convert_dataset(src, dst, window: int = 100, workers: int = 1, frame: str = 
     options = ConvertOptions(window=window, frame=frame, tail=tail, min_tail=min_tail, noise=noise or RadarNoise(),
                              inflate_with_residuals=inflate_with_residuals, point_covariance=point_covariance,
                              yaw_rate_std=yaw_rate_std, doppler_spread_std=doppler_spread_std, extent=tuple(extent),
-                             targets=targets)
+                             targets=targets, pad_splits=tuple(pad_splits), test_from_validation=test_from_validation)
     options.validate()
+    sequence_splits(dataset, test_from_validation)  # a source that cannot be split fails before any work
     options, noise_source = _noise_for(dataset, options, noise is not None)
     if noise_source == "default":
         warnings.warn(f"{dataset.root}: no {layout.SIMULATION_JSON} and no noise given: R uses the simulator's default "
@@ -758,11 +809,14 @@ def _manifest(dataset: RadarScenes, options: ConvertOptions, noise_source: str, 
 
     splits: dict[str, dict] = {}
     for r in results:
-        entry = splits.setdefault(r["split"], {"sequences": [], "windows": 0, "steps": 0, "points_kept": 0})
+        entry = splits.setdefault(r["split"], {"sequences": [], "windows": 0, "steps": 0, "points_kept": 0,
+                                               "clusters": 0, "clusters_in_windows": 0})
         entry["sequences"].append(r["sequence"])
         entry["windows"] += r["windows"]
         entry["steps"] += r["steps"]
         entry["points_kept"] += r["points"]["kept"]
+        entry["clusters"] += r.get("clusters", {}).get("all", 0)  # every vehicle cluster (track, scan)
+        entry["clusters_in_windows"] += r.get("clusters", {}).get("in_windows", 0)
     return {
         "schema_version": schema.SCHEMA_VERSION,
         "source": str(dataset.root),

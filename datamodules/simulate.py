@@ -10,11 +10,15 @@ Layout written under ``OUT``::
     OUT/ground_truth/<sequence>.parquet  every simulated object's 100 Hz state + manoeuvre
     OUT/ground_truth/simulation.json     preset, seed, radar noise, manoeuvre codes
 
-Sequence categories: ``train`` and ``validation`` (ordinary traffic, ``sequence_<n>``)
-and the two out-of-distribution test drives, ``sequence_eight`` with category
-``eight`` and ``sequence_follow`` with category ``follow``. They are separate
-recordings (own seeds, own scenarios), never mixed into train/validation: the official
-helper's ``get_training_sequences`` (category == "train") ignores them too.
+Sequence categories: ``train``, ``validation`` and ``test`` (ordinary traffic,
+``sequence_<n>``; ``test`` is the held-out split nothing trains or selects on, drawn like
+validation's with its own seeds) and the two out-of-distribution test drives,
+``sequence_eight`` with category ``eight`` and ``sequence_follow`` with category
+``follow``. Every sequence is a separate recording (own seed, own scenario, own time
+base), never mixed into another split: the official helper's ``get_training_sequences``
+(category == "train") ignores all but train. The test sequences come last in the plan
+(after the drives), so every earlier sequence keeps the seed ``(seed, index)`` and time base
+it had before the test split existed.
 
 Everything is written to ``OUT.partial-<pid>`` and renamed to ``OUT`` at the end.
 
@@ -65,13 +69,15 @@ class Preset:
     clutter_per_scan: float
     eight_duration_s: float
     follow_duration_s: float
+    n_test: int  # held-out traffic sequences, drawn like validation's
 
 
 PRESETS = {
-    "smoke": Preset("smoke", 2, 1, 14.0, 40.0, 8.0, 15.0, 16.0, 16.0),
-    "default": Preset("default", 8, 3, 60.0, 24.0, 6.0, 40.0, 60.0, 60.0),
-    # Sized to the paper: ~5000 training and ~2000 validation windows of K = 100.
-    "paper": Preset("paper", 45, 19, 150.0, 24.0, 4.0, 60.0, 180.0, 180.0),
+    "smoke": Preset("smoke", 2, 1, 14.0, 40.0, 8.0, 15.0, 16.0, 16.0, n_test=1),
+    "default": Preset("default", 8, 3, 60.0, 24.0, 6.0, 40.0, 60.0, 60.0, n_test=3),
+    # Sized to the paper: ~5000 training and ~2000 validation windows of K = 100 (and as
+    # many held-out test windows as validation's).
+    "paper": Preset("paper", 45, 19, 150.0, 24.0, 4.0, 60.0, 180.0, 180.0, n_test=19),
 }
 
 _VEHICLE_MIX = ((Label.CAR, 0.78, (4.5, 1.8)), (Label.LARGE_VEHICLE, 0.1, (5.8, 2.1)),
@@ -358,12 +364,18 @@ def _write_sequence(folder: Path, radar, odometry, scenes: dict, category: str):
 
 
 def sequence_plan(preset: Preset) -> list[tuple[str, str, str, float]]:
-    """``(name, category, kind, duration_s)`` of every sequence of a preset, in order."""
+    """``(name, category, kind, duration_s)`` of every sequence of a preset, in order.
+
+    The test sequences come last (numbered after validation's): a sequence's position in
+    the plan is its seed's index, so the others keep the seeds they had before.
+    """
     plan = []
     for i in range(preset.n_train + preset.n_validation):
         plan.append((f"sequence_{i + 1}", "train" if i < preset.n_train else "validation", "traffic", preset.duration_s))
     plan.append(("sequence_eight", "eight", "eight", preset.eight_duration_s))
     plan.append(("sequence_follow", "follow", "follow", preset.follow_duration_s))
+    first = preset.n_train + preset.n_validation
+    plan += [(f"sequence_{first + j + 1}", "test", "traffic", preset.duration_s) for j in range(preset.n_test)]
     return plan
 
 
@@ -371,8 +383,9 @@ def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: Rad
                      progress: bool = False) -> Path:
     """Write a simulated RadarScenes-layout dataset to ``out_dir`` and return it.
 
-    If ``out_dir`` already holds a finished simulation with the same preset and seed it
-    is returned unchanged; any other existing content is an error.
+    If ``out_dir`` already holds a finished simulation with the same preset (and the
+    preset's sizes) and seed it is returned unchanged; any other existing content is an
+    error.
 
     Args:
         out_dir: the dataset root to create.
@@ -393,8 +406,12 @@ def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: Rad
     marker = out_dir / layout.GROUND_TRUTH_DIR / layout.SIMULATION_JSON
     if marker.is_file():
         done = json.loads(marker.read_text())
-        if done.get("preset") == preset and done.get("seed") == seed:
+        if done.get("preset") == preset and done.get("seed") == seed and done.get("preset_sizes") == asdict(config):
             return out_dir
+        if done.get("preset") == preset and done.get("seed") == seed:
+            raise FileExistsError(f"{out_dir}: holds a simulation of preset {preset!r}, seed {seed}, made with other "
+                                  f"sizes ({done.get('preset_sizes')}; this version's: {asdict(config)}, e.g. before "
+                                  "the test split existed)")
         raise FileExistsError(f"{out_dir}: holds a simulation with preset {done.get('preset')!r}, seed {done.get('seed')}")
     if out_dir.exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir}: exists and is not empty")
@@ -429,6 +446,7 @@ def simulate_dataset(out_dir, preset: str = "default", seed: int = 0, model: Rad
         "labels": {label.name: int(label) for label in Label},
         "splits": {"train": [n for n, c, _, _ in plan if c == "train"],
                    "validation": [n for n, c, _, _ in plan if c == "validation"],
+                   "test": [n for n, c, _, _ in plan if c == "test"],
                    "eight": ["sequence_eight"], "follow": ["sequence_follow"]},
         "radar_points": counts,
     }

@@ -2,8 +2,9 @@
 control, from metrics.json.
 
 Every number in report.md's tables is printed from the (rounded) values in metrics.json, so the
-two always agree (stage times come from timings.json). Figures show each drive as one
-continuous track, as the paper does.
+two always agree (stage times come from timings.json): the mean over seeds with its range
+``[min, max]`` (from ``<metric>_per_seed``) where the study ran two or more seeds. Figures show
+each drive as one continuous track, as the paper does, on the first seed's world.
 """
 
 from __future__ import annotations
@@ -23,13 +24,14 @@ from tensordict import TensorDictBase  # noqa: E402
 from estimators import keys  # noqa: E402
 from estimators.linalg import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
-from recipes.paper import conclusions_table, headline_conclusions, markdown_table, paper_comparison  # noqa: E402
+from recipes.paper import (NOT_RESOLVED, conclusions_table, headline_conclusions, markdown_table,  # noqa: E402
+                           paper_comparison, per_seed, with_range)
 
 PAPER_PAIR = ("KalmanNet", "IMM")
 COMPONENTS = keys.STATE_NAMES
 MEASUREMENT = "Measurement"
 SCENE_SPLITS = {"eight": "eight_continuous", "follow": "follow_continuous"}
-HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", "calibration"
+HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "test_centroid", "test", "calibration"  # recipes.study's
 EXTRA = "KalmanNet (centre targets)"
 DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")  # recipes.study's rows on raw detections
 
@@ -69,14 +71,27 @@ def _fmt(value) -> str:
     return "–" if value is None else f"{value:.4g}"
 
 
-def _bold_better(values: list, lower_is_better: bool = True) -> list[str]:
-    present = [v for v in values if v is not None]
-    best = (min if lower_is_better else max)(present) if present else None
-    return [f"**{_fmt(v)}**" if v is not None and v == best and len(present) > 1 else _fmt(v) for v in values]
-
-
 def _get(results: dict, name: str, split: str, field: str):
     return results.get(name, {}).get(split, {}).get(field)
+
+
+def _cell(results: dict, name: str, split: str, field: str) -> str:
+    """One number of the report: the mean over seeds, with its range [min, max] over them."""
+    return with_range(_get(results, name, split, field), per_seed(results, name, split, field))
+
+
+def _bold_better(results: dict, names: list[str], split: str, field: str, lower_is_better: bool = True) -> list[str]:
+    """Each name's cell, the best mean in bold."""
+    values = [_get(results, n, split, field) for n in names]
+    present = [v for v in values if v is not None]
+    best = (min if lower_is_better else max)(present) if present else None
+    cells = [_cell(results, n, split, field) for n in names]
+    return [f"**{c}**" if v is not None and v == best and len(present) > 1 else c for c, v in zip(cells, values)]
+
+
+def unanimous(verdicts: list[str]) -> str:
+    """One verdict for all seeds: theirs where they agree, else "not resolved"."""
+    return verdicts[0] if len(set(verdicts)) == 1 else NOT_RESOLVED
 
 
 HELD_OUT_FIELDS = [("position_rmse", "RMSE pos (m)"), ("mae_x", "MAE x (m)"), ("mae_y", "MAE y (m)"),
@@ -84,6 +99,8 @@ HELD_OUT_FIELDS = [("position_rmse", "RMSE pos (m)"), ("mae_x", "MAE x (m)"), ("
 ALL_FIELDS = [("position_rmse", "RMSE pos"), ("velocity_rmse", "RMSE vel"), ("acceleration_rmse", "RMSE acc"),
               ("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"), ("nis_dof_mean", "NIS dof"),
               ("nis_inside_95", "NIS in 95%"), ("covariance_volume_geomean", "cov. volume")]
+CONSISTENCY_FIELDS = [("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"),
+                      ("nis_dof_mean", "NIS dof"), ("nis_inside_95", "NIS in 95%")]
 CALIBRATION_FIELDS = [(CALIBRATION, "nees_mean", "NEES, z = truth + noise from R"),
                       (CALIBRATION, "nees_inside_95", "in 95%"),
                       (CALIBRATION, "nis_mean", "NIS (cal.)"), (CALIBRATION, "nis_dof_mean", "NIS dof"),
@@ -94,7 +111,7 @@ CALIBRATION_FIELDS = [(CALIBRATION, "nees_mean", "NEES, z = truth + noise from R
 
 def table_held_out(results: dict) -> str:
     names = [n for n in results if HELD_OUT_CENTROID in results[n]]
-    rows = [[name, *(_fmt(_get(results, name, HELD_OUT_CENTROID, f)) for f, _ in HELD_OUT_FIELDS)] for name in names]
+    rows = [[name, *(_cell(results, name, HELD_OUT_CENTROID, f) for f, _ in HELD_OUT_FIELDS)] for name in names]
     return markdown_table(["estimator", *(label for _, label in HELD_OUT_FIELDS)], rows)
 
 
@@ -102,18 +119,19 @@ def table_scene(results: dict, split: str, names: tuple[str, ...] = PAPER_PAIR) 
     names = [n for n in names if split in results.get(n, {})]
     fields = [(f"{q}_rmse", f"RMSE {q}") for q in ("position", "velocity", "acceleration")]
     fields += [(f"mae_{c}", f"MAE {c}") for c in COMPONENTS] + [(f"sigma_{c}", f"σ {c}") for c in COMPONENTS]
-    rows = [[label, *_bold_better([results[n][split].get(f) for n in names])] for f, label in fields]
+    rows = [[label, *_bold_better(results, names, split, f)] for f, label in fields]
     return markdown_table(["metric", *names], rows)
 
 
 def table_all(results: dict, splits: list[str]) -> str:
-    rows = [[split, name, *(_fmt(results[name][split].get(f)) for f, _ in ALL_FIELDS)]
+    rows = [[split, name, *(_cell(results, name, split, f) for f, _ in ALL_FIELDS)]
             for split in splits for name in results if split in results[name]]
     return markdown_table(["split", "estimator", *(label for _, label in ALL_FIELDS)], rows)
 
 
 def measurement_ratios(results: dict, splits: list[str]) -> list[dict]:
-    """Each filter's position RMSE over the measurement row's, per split (< 1: it helps)."""
+    """Each filter's position RMSE over the measurement row's, per split (< 1: it helps):
+    ``ratios`` on each seed (its own world's two numbers), ``ratio`` their mean."""
     rows = []
     for split in splits:
         baseline = _get(results, MEASUREMENT, split, "position_rmse")
@@ -121,7 +139,12 @@ def measurement_ratios(results: dict, splits: list[str]) -> list[dict]:
             value = _get(results, name, split, "position_rmse")
             if name == MEASUREMENT or baseline is None or value is None:
                 continue
-            rows.append({"split": split, "estimator": name, "ratio": value / baseline})
+            values, baselines = (per_seed(results, n, split, "position_rmse") for n in (name, MEASUREMENT))
+            if len(values) == len(baselines) > 0 and None not in values and None not in baselines:
+                ratios = [v / b for v, b in zip(values, baselines)]
+            else:  # results without per-seed values: one seed
+                ratios = [value / baseline]
+            rows.append({"split": split, "estimator": name, "ratio": sum(ratios) / len(ratios), "ratios": ratios})
     return rows
 
 
@@ -129,35 +152,76 @@ def table_measurement(results: dict, splits: list[str]) -> str:
     def verdict(ratio: float) -> str:
         return "yes" if ratio <= 1.0 else "within 2%" if ratio <= 1.02 else "no"
 
-    rows = [[r["split"], r["estimator"], _fmt(_get(results, r["estimator"], r["split"], "position_rmse")),
-             _fmt(_get(results, MEASUREMENT, r["split"], "position_rmse")), f"{r['ratio']:.3f}", verdict(r["ratio"])]
+    def ratio(r: dict) -> str:
+        low, high = min(r["ratios"]), max(r["ratios"])
+        return f"{r['ratio']:.3f}" + (f" [{low:.3f}, {high:.3f}]" if len(r["ratios"]) > 1 else "")
+
+    rows = [[r["split"], r["estimator"], _cell(results, r["estimator"], r["split"], "position_rmse"),
+             _cell(results, MEASUREMENT, r["split"], "position_rmse"), ratio(r), unanimous([verdict(x) for x in r["ratios"]])]
             for r in measurement_ratios(results, splits)]
-    return markdown_table(["split", "estimator", "RMSE pos", "measurement's", "ratio", "beats it"], rows)
+    return markdown_table(["split", "estimator", "RMSE pos", "measurement's", "ratio", "beats it (every seed)"], rows)
 
 
 def table_calibration(results: dict) -> str:
     names = [n for n in results if CALIBRATION in results[n]]
-    rows = [[name, *(_fmt(_get(results, name, split, f)) for split, f, _ in CALIBRATION_FIELDS)] for name in names]
+    rows = [[name, *(_cell(results, name, split, f) for split, f, _ in CALIBRATION_FIELDS)] for name in names]
     return markdown_table(["estimator", *(label for _, _, label in CALIBRATION_FIELDS)], rows)
+
+
+def table_consistency(results: dict, splits: list[str]) -> str:
+    """NEES and NIS of every estimator on ``splits`` (the drives): split | estimator | ..."""
+    rows = [[split, name, *(_cell(results, name, split, f) for f, _ in CONSISTENCY_FIELDS)]
+            for split in splits for name in results if split in results[name]]
+    return markdown_table(["split", "estimator", *(label for _, label in CONSISTENCY_FIELDS)], rows)
 
 
 def table_bias(results: dict, splits: list[str]) -> str:
     fields = [("nees_position_mean", "position NEES (2 dof)"), ("mean_error_x", "mean error x (m)"),
               ("mean_error_y", "mean error y (m)"), ("sigma_x", "σ x (m)"), ("sigma_y", "σ y (m)")]
-    rows = [[split, *(_fmt(_get(results, MEASUREMENT, split, f)) for f, _ in fields)]
+    rows = [[split, *(_cell(results, MEASUREMENT, split, f) for f, _ in fields)]
             for split in splits if split in results.get(MEASUREMENT, {})]
     return markdown_table(["split", *(label for _, label in fields)], rows)
 
 
 def table_training(trained: dict) -> str:
-    fields = [("targets", "targets"), ("epochs_run", "epochs run"), ("best_epoch", "best epoch"), ("best_validation_loss", "best validation loss"),
-              ("max_epochs", "max epochs"), ("patience", "patience"), ("skipped_steps", "skipped steps")]
-    rows = [[name, *(_fmt(v) if isinstance(v := info.get(f), float) else str(v) for f, _ in fields)]
-            for name, info in trained.items()]
-    return markdown_table(["estimator", *(label for _, label in fields)], rows)
+    """A row per trained estimator and seed: when it stopped and which epoch it kept."""
+    fields = [("epochs_run", "epochs run"), ("best_epoch", "best epoch (from 0)"),
+              ("best_validation_loss", "best validation loss"), ("steps", "optimiser steps"),
+              ("skipped_steps", "skipped steps")]
+    rows = []
+    for name, info in trained.items():
+        for run in info.get("seeds", [info]):
+            after = run["best_epoch"] + 1 > run["epochs_run"] / 3
+            rows.append([name, str(run.get("data_seed", "–")), str(run.get("init_seed", "–")), str(info["targets"]),
+                         *(_fmt(v) if isinstance(v := run.get(f), float) else str(v) for f, _ in fields),
+                         "yes" if after else "no", str(info["max_epochs"]), str(info["patience"])])
+    header = ["estimator", "data seed", "init seed", "targets", *(label for _, label in fields),
+              "best after the first third", "max epochs", "patience"]
+    return markdown_table(header, rows)
 
 
-# The study's split for each of the paper's: Table I on centroid targets, the drives continuous.
+def table_data(data: dict) -> str:
+    """Per split: its windows and the fraction of its clusters they keep, over seeds."""
+    windows, kept = data.get("windows", {}), data.get("clusters_kept", {})
+    rows = [[split, with_range(windows.get(split), data.get("windows_per_seed", {}).get(split, [])),
+             with_range(kept.get(split), data.get("clusters_kept_per_seed", {}).get(split, [])),
+             ", ".join(data.get("sequences", {}).get(split, []))] for split in windows]
+    return markdown_table(["split", "windows", "clusters kept", "sequences (first seed)"], rows)
+
+
+def table_stages(stage_seconds: dict[str, float], per_seed_seconds: dict[str, list[float]] | None) -> str:
+    """Each stage's time in all and per seed (mean [min, max])."""
+    rows = []
+    for stage, seconds in stage_seconds.items():
+        each = (per_seed_seconds or {}).get(stage, [])
+        mean = sum(each) / len(each) if each else None
+        rows.append([stage, f"{seconds:.1f}", f"{mean:.1f} [{min(each):.1f}, {max(each):.1f}]" if len(each) > 1
+                     else f"{seconds:.1f}"])
+    return markdown_table(["stage", "seconds, all seeds", "per seed"], rows)
+
+
+# The study's split for each of the paper's: Table I (the paper's held-out "validation") is the
+# study's held-out test split on centroid targets, the drives continuous.
 PAPER_SPLITS = {"validation": HELD_OUT_CENTROID, **SCENE_SPLITS}
 
 
@@ -241,8 +305,10 @@ def _protocol(metrics: dict) -> list[str]:
     ]
 
 
-def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_seconds: dict[str, float] | None = None) -> None:
-    """``out/report.md``, ``out/metrics.json`` and ``out/figures/*.png``, each written atomically."""
+def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_seconds: dict[str, float] | None = None,
+                 per_seed_seconds: dict[str, list[float]] | None = None) -> None:
+    """``out/report.md``, ``out/metrics.json`` and ``out/figures/*.png``, each written atomically
+    (the figures from ``traces``, the first seed's)."""
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     results = metrics["results"]
@@ -254,26 +320,45 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
         if any(n in scene_traces_ for n in PAPER_PAIR):
             images[scene] = _scene_figures(figures, scene, scene_traces_)
     data = metrics["data"]
+    seeds = metrics.get("seeds", [metrics["seed"]])
     source = ("synthetic: simulated by kalmanbench in the RadarScenes layout, with exact ground truth"
               if data["synthetic"] else f"RadarScenes at {data['source']}")
     lines = [
         "# kalmanbench study: KalmanNet against classical filters on radar clusters",
         "",
-        f"Data: {source}; windows {data['windows']}. Preset `{metrics['preset']}`, seed {metrics['seed']}.",
+        f"Data: {source}. Preset `{metrics['preset']}`; seeds {seeds} (data seeds: each its own "
+        f"{'simulated world' if data['synthetic'] else 'run on the same data'}; initialisation and training seeds "
+        f"{metrics.get('init_seeds', [])}). Every number is the mean over the seeds"
+        + (", with its range [min, max] over them." if len(seeds) > 1 else "."),
+        "",
+        "Splits, by sequence: `train` (trained on), `validation` (early stopping: every choice the study makes) and "
+        "`test`, held out (nothing trains or selects on it): the held-out numbers below are the test split's and the "
+        "two drives'."
+        + (" This source has no test sequences of its own: every other validation sequence in natural name order (the "
+           "2nd, 4th, ...) was converted into `test`, the others stay `validation`."
+           if data.get("parameters", {}).get("test_from_validation") else "")
+        + " The test split and the drives keep their short tracks and tails (a last window shorter than K is padded; "
+        "padded steps count in no metric); train and validation are whole K-step windows.",
+        "",
+        table_data(data),
+        "",
         *_protocol(metrics),
         "",
         "## Against the paper: its Tables I-III beside the study's numbers",
         "",
-        "Table I is the held-out split against centroid targets (KalmanNet trained against centroids, as real",
+        "Table I is the held-out test split against centroid targets (KalmanNet trained against centroids, as real",
         "RadarScenes allows); Tables II and III are the drives as one continuous track each, as the paper shows them.",
         "",
         paper_comparison(results, PAPER_SPLITS),
         "",
         "## The paper's headline conclusions: does the study agree?",
         "",
+        "Judged on every seed: the study agrees (or disagrees) only where every seed does; where the seeds differ "
+        "(the range straddles the claim) it is not resolved.",
+        "",
         conclusions_table(headline_conclusions(results, PAPER_SPLITS)),
         "",
-        f"## Table I: held-out windows against centroid targets (`{HELD_OUT_CENTROID}`)",
+        f"## Table I: held-out test windows against centroid targets (`{HELD_OUT_CENTROID}`)",
         "",
         table_held_out(results),
         "",
@@ -282,7 +367,7 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
         if present(split):
             lines += [f"## Table {number}: `{split}` (better of KalmanNet and IMM in bold)", "", table_scene(results, split), ""]
     lines += ["## Every estimator: accuracy and consistency", "",
-              "`validation` is the held-out windows against the true centre; `*_continuous` the drives as one track; "
+              "`test` is the held-out windows against the true centre; `*_continuous` the drives as one track; "
               "`eight`/`follow` the same drives in K-step windows that restart the filters.", "",
               table_all(results, splits), ""]
     if MEASUREMENT in results:
@@ -295,6 +380,11 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "A filter whose models are right is consistent here (NEES near 4). The excess on the real measurements "
                   "is then what R does not describe, split into its position and velocity parts (2 dof each).", "",
                   table_calibration(results), ""]
+    drives = [s for s in SCENE_SPLITS.values() if present(s)]
+    if drives:
+        lines += ["## Consistency on the drives: NEES and NIS of each continuous track", "",
+                  "NEES on position+velocity (4 dof; its 95% interval is that of 4 dof), NIS per step with its mean degrees "
+                  "of freedom (2 + velocity rank) beside it.", "", table_consistency(results, drives), ""]
     if MEASUREMENT in results:
         lines += ["## What R does not describe: the measurement's own error", "",
                   "The measurement row's position NEES would be 2 if R described its error; its mean error is the part of the "
@@ -322,11 +412,12 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   table_all({n: results[n] for n in ("KalmanNet", EXTRA) if n in results}, splits), ""]
     if metrics["config"].get("trained"):
         lines += ["## Training (early stopping on the validation loss; the best epoch's weights kept)", "",
-                  table_training(metrics["config"]["trained"]), ""]
+                  "Per trained row and seed; converged where the best epoch is not in the first third of the epochs run.",
+                  "", table_training(metrics["config"]["trained"]), ""]
     if stage_seconds:
-        lines += ["## Time of each stage", "", markdown_table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in stage_seconds.items()]), ""]
+        lines += ["## Time of each stage", "", table_stages(stage_seconds, per_seed_seconds), ""]
     for scene, names in images.items():
-        lines += [f"## Figures: `{scene}`", ""] + [f"![{n}](figures/{n})" for n in names] + [""]
+        lines += [f"## Figures: `{scene}` (seed {seeds[0] if seeds else metrics['seed']})", ""] + [f"![{n}](figures/{n})" for n in names] + [""]
     lines += [f"Generated {metrics['created']} with torch {metrics['versions']['torch']}; "
               f"data manifest sha256 {data['manifest_sha256'][:16]}…; the same numbers, and the configuration, in metrics.json.", ""]
     write_atomically(out / "report.md", "\n".join(lines))

@@ -13,7 +13,18 @@ calibration control runs the filters on the same windows with the measurements r
 truth plus noise drawn from the written R: a correctly specified filter is consistent there, so
 what remains on the real measurements is what R does not describe.
 
-    kalmanbench study --preset default --out study           # synthetic data, ~5 minutes on 2 cores
+Protocol: three splits by sequence: ``train`` (trained on), ``validation`` (early stopping and
+every other choice) and ``test``, held out: nothing trains or selects on it, and the report's
+held-out numbers are its (beside the two drives). The simulator writes test sequences of its
+own; a real RadarScenes copy (train and validation only) has every other validation sequence
+in natural name order converted into ``test`` (``datamodules.convert.sequence_splits``). The
+test split and the drives keep their short tracks and tails (padded windows, whose padded
+steps no metric counts). The study runs ``--seeds N`` seeds, each with its own simulated world
+(data seed ``s``) and its own initialisation and training seed (``1000 + s``); every number it
+reports is the mean over seeds with its range, and a conclusion against the paper is drawn only
+where every seed draws it.
+
+    kalmanbench study --preset default --out study           # synthetic data, 3 seeds
     kalmanbench study --data /path/to/RadarScenes --out real  # a real RadarScenes copy
 """
 
@@ -26,36 +37,48 @@ import math
 import os
 import platform
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from datamodules.clusters import RadarClusterDataModule, continuous_tracks, read_manifest
+from datamodules.clusters import RadarClusterDataModule, joined_continuous_tracks, read_manifest
 from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter,
-                        PositionVelocity, RadarDetection, keys)
+                        PositionVelocity, RadarDetection, VisibleFace, keys)
 from estimators.baseline import MeasurementBaseline
 from estimators.imm import DEFAULT_TURN_RATE
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
+from recipes.noise_fit import position_noise_scale, scale_position_noise
 from recipes.task import TARGET_KEYS, EstimatorTask, class_name
 
 SCENES = ("eight", "follow")
-# The evaluation sets, in report order. Table I is the held-out split against centroid
-# targets (as the paper could have it); "validation" is the same windows against the true
-# centre, where consistency can be measured; the drives are continuous tracks (as the paper
-# shows them) and, beside them, the K-step windows the filters restart on.
-HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "validation_centroid", "validation", "calibration"
+# The evaluation sets, in report order. Table I is the held-out test split against centroid
+# targets (as the paper could have it); "test" is the same windows against the true centre,
+# where consistency can be measured; the drives are continuous tracks (as the paper shows
+# them) and, beside them, the K-step windows the filters restart on. The validation split
+# (early stopping) is evaluated too, against both targets, but concludes nothing.
+HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "test_centroid", "test", "calibration"
+SELECTION_CENTROID, SELECTION = "validation_centroid", "validation"
 CONTINUOUS = {scene: f"{scene}_continuous" for scene in SCENES}
+# Converted with their short tracks and tails padded (``pad_splits``): what is evaluated on
+# keeps at least 95% of its clusters (metrics.json: data.clusters_kept); train and validation
+# are whole K-step windows.
+PADDED_SPLITS = (HELD_OUT, *SCENES)
+INIT_SEED_OFFSET = 1000  # data seed s: initialisation and training seed 1000 + s
 # The filters on the raw detections (RadarDetection; the others take the Cartesian pre-fit).
 DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")
-DETECTION_BATCH_SIZE = 512  # windows per evaluation batch of those rows (their torch step costs per step)
+VISIBLE_FACE_ROW = "IMM (visible face)"
+# Windows per evaluation rollout, by measurement form: the filters on raw detections run the
+# torch step, whose cost is per step, so they take many windows at once (windows are independent).
+EVALUATION_WINDOWS = {"cartesian": 512, "detections": 1024}
 # The filters whose consistency the calibration control checks (the others: see the report).
-CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle", *DETECTION_ROWS)
+CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle", *DETECTION_ROWS, VISIBLE_FACE_ROW)
 
 
 @dataclass(frozen=True)
@@ -69,16 +92,27 @@ class StudyPreset:
     imm_epochs: int  # at most, for the tuned IMM
     patience: int  # epochs without a better validation loss before training stops
     imm_batch_size: int  # the tuned IMM's batches
+    seeds: int  # seeds run (each its own simulated world and initialisation), unless --seeds says
+    # The fewest steps of a padded tail window of the test split and the drives (a track with
+    # fewer steps in all is dropped): 3 keeps over 99% of their clusters.
+    min_tail: int = 3
     learning_rate: float = 1e-3
     # Adam moves each log-noise and transition logit by about this much a step; at 2e-2 the
     # tuned IMM's validation loss still fell linearly after 30 epochs of 3 steps.
     imm_learning_rate: float = 0.1
 
 
+# default's patience 3, at most 30 epochs: trained to convergence in the sense that every trained
+# row's best epoch falls after the first third of its run, on each of the 3 seeds (measured, best
+# epoch from 0 / epochs run: KalmanNet 3/7, 4/8, 19/23; IMM (tuned) 14/18, 4/8, 7/11; KalmanNet
+# (centre targets) 2/6, 17/21, 8/12); no run reached 30 epochs.
 PRESETS = {
-    "smoke": StudyPreset("smoke", window=100, batch_size=8, kalmannet_epochs=2, imm_epochs=2, patience=1, imm_batch_size=16),
-    "default": StudyPreset("default", window=100, batch_size=32, kalmannet_epochs=30, imm_epochs=30, patience=2, imm_batch_size=32),
-    "paper": StudyPreset("paper", window=100, batch_size=32, kalmannet_epochs=100, imm_epochs=50, patience=4, imm_batch_size=32),
+    "smoke": StudyPreset("smoke", window=100, batch_size=8, kalmannet_epochs=2, imm_epochs=2, patience=1, imm_batch_size=16,
+                         seeds=2),
+    "default": StudyPreset("default", window=100, batch_size=32, kalmannet_epochs=30, imm_epochs=30, patience=3,
+                           imm_batch_size=32, seeds=3),
+    "paper": StudyPreset("paper", window=100, batch_size=32, kalmannet_epochs=100, imm_epochs=50, patience=4,
+                         imm_batch_size=32, seeds=3),
 }
 
 
@@ -90,6 +124,10 @@ class Row:
     trained_on: str | None = None  # "centroid" or "ground_truth" targets; None: not trained
     needs_truth: bool = False  # reads the true acceleration (only simulated data have it)
     measurement: str = "cartesian"  # what it is fed: the Cartesian pre-fit or the raw "detections"
+    # Its R's position block rescaled by a factor fitted on each seed's training split against
+    # the true centre (recipes/noise_fit.py): for a model that predicts where on the object the
+    # point lies, whose spread is less than the converter's white offset term.
+    fit_position_noise: bool = False
 
 
 def _imm(learnable: bool, measurement=None) -> IMM:
@@ -99,7 +137,8 @@ def _imm(learnable: bool, measurement=None) -> IMM:
 
 
 def estimators(seed: int) -> dict[str, Row]:
-    """The estimators under study, in report order."""
+    """The estimators under study, in report order; ``seed`` (the initialisation seed) draws
+    KalmanNet's initial weights."""
     torch.manual_seed(seed)  # KalmanNet's initial weights
     return {
         "Measurement": Row(MeasurementBaseline()),
@@ -114,6 +153,9 @@ def estimators(seed: int) -> dict[str, Row]:
         # The same models without the converter's pre-fit: each selected detection an EKF update.
         DETECTION_ROWS[0]: Row(_imm(False, RadarDetection()), measurement="detections"),
         DETECTION_ROWS[1]: Row(KalmanFilter(ConstantAcceleration(0.5), RadarDetection()), measurement="detections"),
+        # The untuned IMM with the visible-face model of a car's nominal size (4.5 x 1.8 m): the
+        # fused point is where the radar sees the car, not its centre.
+        VISIBLE_FACE_ROW: Row(_imm(False, VisibleFace(4.5, 1.8)), fit_position_noise=True),
     }
 
 
@@ -122,15 +164,20 @@ def _say(message: str) -> None:
 
 
 class Stopwatch:
-    """Wall time of each stage, in the order they ran."""
+    """Wall time of each stage, in the order they ran: in all (``seconds``) and per seed
+    (``per_seed[stage][i]``, the i-th seed's; set :attr:`seed_index` before a seed's stages)."""
 
-    def __init__(self) -> None:
+    def __init__(self, n_seeds: int = 1) -> None:
         self.seconds: dict[str, float] = {}
+        self.per_seed: dict[str, list[float]] = {}
+        self.n_seeds, self.seed_index = n_seeds, 0
 
     def __call__(self, stage: str, work: Callable):
         start = time.perf_counter()
         result = work()
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+        elapsed = time.perf_counter() - start
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + elapsed
+        self.per_seed.setdefault(stage, [0.0] * self.n_seeds)[self.seed_index] += elapsed
         return result
 
 
@@ -166,11 +213,15 @@ def _versions() -> dict[str, str]:
 def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, clock: Stopwatch) -> dict[str, Path]:
     """Simulate (or take ``data``, a RadarScenes root) and convert, once per kind of target.
 
-    Returns ``{"centroid": ..., "ground_truth": ...}``: train and validation against the
+    Returns ``{"centroid": ..., "ground_truth": ...}``: train, validation and test against the
     cluster centroid (the reproduction: what real data allows) and against the object's
-    centre (only simulated data have it; a real source gives its centroids in both).
+    centre (only simulated data have it; a real source gives its centroids in both). The test
+    split and the drives are converted with their short tails padded (:data:`PADDED_SPLITS`);
+    a source without test sequences (real RadarScenes) has every other validation sequence
+    converted into the test split (``datamodules.convert.sequence_splits``).
     """
     from datamodules.convert import convert_dataset
+    from datamodules.radarscenes import RadarScenes
     from datamodules.simulate import simulate_dataset
 
     if data is None:
@@ -181,18 +232,32 @@ def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, cl
         except FileExistsError as err:
             raise FileExistsError(f"{err}; this study asks for preset {preset.simulation!r}, seed {seed}: "
                                   "use another --out, or that preset and seed") from None
+        split_validation = False
     else:
         raw = Path(data)
+        split_validation = "test" not in set(RadarScenes(raw).sequences.values())
+        if split_validation:
+            _say(f"{raw} has no test sequences: every other validation sequence (natural name order: the 2nd, 4th, ...) "
+                 "is converted into the held-out test split")
     converted = {}
     # A real source has no ground truth: its one conversion serves as both.
     for targets in ("centroid", "ground_truth") if data is None else ("centroid",):
         path = out / ("clusters" if targets == "ground_truth" else "clusters_centroid")
-        _say(f"converting {raw} to radar-cluster windows (K = {preset.window}, {targets} targets) in {path}")
-        clock(f"convert ({targets})", lambda: convert_dataset(raw, path, window=preset.window, targets=targets,
-                                                               workers=min(2, os.cpu_count() or 1)))
+        _say(f"converting {raw} to radar-cluster windows (K = {preset.window}, {targets} targets; {', '.join(PADDED_SPLITS)} "
+             f"with their tails of >= {preset.min_tail} steps padded) in {path}")
+        clock(f"convert ({targets})", lambda: convert_dataset(
+            raw, path, window=preset.window, targets=targets, workers=min(2, os.cpu_count() or 1), tail="drop",
+            min_tail=preset.min_tail, pad_splits=PADDED_SPLITS, test_from_validation=split_validation))
         converted[targets] = path
     converted.setdefault("ground_truth", converted["centroid"])
     return converted
+
+
+def clusters_kept(manifest: dict) -> dict[str, float | None]:
+    """Per split, the fraction of its vehicle clusters (one track in one scan) that are steps
+    of a converted window (the rest: tracks and tails too short for a window)."""
+    return {split: (entry["clusters_in_windows"] / entry["clusters"] if entry.get("clusters") else None)
+            for split, entry in manifest["splits"].items()}
 
 
 def calibration_batch(batch: TensorDictBase, generator: torch.Generator, measurement=None) -> TensorDictBase:
@@ -263,116 +328,341 @@ def train(out: Path, name: str, task: EstimatorTask, datamodule: RadarClusterDat
             "skipped_steps": task.skipped_steps, "max_epochs": epochs, "patience": patience}
 
 
+def _count(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name}: {value!r}, expected an integer >= {minimum}")
+    return value
+
+
+@dataclass
+class EvaluationSet:
+    """One evaluation split of one seed: its K-step windows (``windows()`` yields their
+    batches) or a drive's continuous tracks (``continuous``: the ``(root, split)`` of
+    :func:`~datamodules.clusters.continuous_tracks`)."""
+
+    windows: Callable[[], Iterable[TensorDictBase]] | None = None
+    continuous: tuple[str, str] | None = None
+    transform: Callable[[TensorDictBase], TensorDictBase] | None = None  # applied to the continuous tracks
+
+
+@torch.no_grad()
+def evaluate_sets(estimator: torch.nn.Module, sets: list[tuple[Hashable, EvaluationSet]], measurement: str = "cartesian",
+                  dtype: torch.dtype = torch.float32, keep_traces: Iterable[Hashable] = (),
+                  windows_per_rollout: int = 512) -> dict[Hashable, tuple[dict, dict | None]]:
+    """The metrics of ``estimator`` on each of ``sets`` (by its key), and for the keys in
+    ``keep_traces`` the per-step arrays of the figures (else None).
+
+    The sets share rollouts: every continuous track of every set is rolled out in one
+    ``[tracks, T_max]`` batch, and the windows of all sets in batches of up to
+    ``windows_per_rollout`` windows; each set's metrics count its own rows only. A row's
+    outputs do not depend on the other rows of its batch (but for float rounding: a seed's
+    smoke study alone and beside another differ in 1 of 2926 four-digit numbers, by one in the
+    last digit), so this gives each set's metrics while an estimator whose cost is per step
+    (the torch step, which the filters on raw detections run) pays for far fewer steps.
+    """
+    from recipes.report import scene_traces, step_arrays
+
+    keep = set(keep_traces)
+    metrics = {key: EstimationMetrics(keep_traces=key in keep) for key, _ in sets}
+    parts: dict[Hashable, list] = {key: [] for key, _ in sets if key in keep}
+
+    def roll(batch: TensorDictBase, owners: list[tuple[Hashable, object]]) -> None:
+        out = rollout(estimator, batch).update(batch.select(*TARGET_KEYS, "meta", strict=False))
+        for key, rows in owners:
+            part = out[rows]
+            metrics[key].update(part)
+            if key in parts:
+                parts[key].append(step_arrays(part))
+
+    drives = [(key, s.continuous) for key, s in sets if s.continuous is not None]
+    if drives:
+        tracks, source = joined_continuous_tracks([d for _, d in drives], dtype, measurement=measurement)
+        transforms = {id(s.transform): s.transform for _, s in sets if s.continuous is not None}
+        if len(transforms) > 1:
+            raise ValueError("evaluate_sets: the continuous tracks of one call share one transform")
+        transform = next(iter(transforms.values()))
+        tracks = transform(tracks) if transform is not None else tracks
+        roll(tracks, [(key, torch.from_numpy(np.flatnonzero(source == i))) for i, (key, _) in enumerate(drives)])
+    pending, owners, count = [], [], 0
+    for key, s in sets:
+        if s.windows is None:
+            continue
+        for batch in s.windows():
+            pending.append(batch)
+            owners.append((key, slice(count, count + batch.shape[0])))
+            count += batch.shape[0]
+            if count >= windows_per_rollout:
+                roll(torch.cat(pending, 0) if len(pending) > 1 else pending[0], owners)
+                pending, owners, count = [], [], 0
+    if pending:
+        roll(torch.cat(pending, 0) if len(pending) > 1 else pending[0], owners)
+    return {key: (metrics[key].compute(), scene_traces(parts[key], metrics[key]) if key in parts and parts[key] else None)
+            for key, _ in sets}
+
+
+class SeedData:
+    """One seed's data: its converted folders, its manifest, its data modules and its
+    evaluation sets."""
+
+    def __init__(self, index: int, data_seed: int, init_seed: int, folder: Path, converted: dict[str, Path],
+                 precision: str) -> None:
+        self.index, self.data_seed, self.init_seed, self.folder = index, data_seed, init_seed, folder
+        self.converted, self.precision = converted, precision
+        self.manifest = read_manifest(str(converted["ground_truth"]))
+        self.simulated = self.manifest["targets"]["ground_truth"] > 0
+        splits = self.manifest["splits"]
+        if splits.get(HELD_OUT, {}).get("windows", 0) == 0:
+            raise ValueError(f"{converted['ground_truth']}: no windows in the held-out split {HELD_OUT!r} (windows per "
+                             f"split: { {s: v['windows'] for s, v in splits.items()} }); the study concludes nothing "
+                             "without a split that nothing trains or selects on")
+        self.scenes = [s for s in SCENES if splits.get(s, {}).get("windows", 0) > 0]
+        self.made: dict[tuple, RadarClusterDataModule] = {}
+        self.noise_scales: dict[str, float] = {}  # a fit_position_noise row's factor, by row
+
+    def datamodule(self, targets: str, batch_size: int, measurement: str = "cartesian") -> RadarClusterDataModule:
+        """One checked data module per (targets, batch size, measurement form), shared by training and evaluation."""
+        key = (targets, batch_size, measurement)
+        if key not in self.made:
+            self.made[key] = RadarClusterDataModule(
+                str(self.converted[targets]), batch_size=batch_size, seed=self.init_seed, generate=False,
+                test_splits=[HELD_OUT, SELECTION, *self.scenes], pin_memory=False, precision=self.precision,
+                measurement=measurement)
+            self.made[key].setup("test")
+        return self.made[key]
+
+    def fitted_noise(self, row: Row, name: str):
+        """For a row with ``fit_position_noise``: the batch transform that rescales R's position
+        block by the factor fitted on this seed's training split (true centre), else None."""
+        if not row.fit_position_noise:
+            return None
+        if name not in self.noise_scales:
+            train = self.datamodule("ground_truth", EVALUATION_WINDOWS["cartesian"])._loader("train", train=False)
+            self.noise_scales[name] = position_noise_scale(train, row.estimator.measurement)
+            _say(f"seed {self.data_seed}: {name}'s position noise, fitted on the training split: "
+                 f"{self.noise_scales[name]:.3g} x the converter's R")
+        scale = self.noise_scales[name]
+        return lambda batch: scale_position_noise(batch, scale)
+
+    def sets(self, measurement: str, row: Row, name: str) -> dict[str, EvaluationSet]:
+        """The evaluation sets of estimator ``name`` (``row``), in report order, with the
+        measurement in its form."""
+        batch_size = EVALUATION_WINDOWS[measurement]
+        centroid, truth = (self.datamodule(t, batch_size, measurement) for t in ("centroid", "ground_truth"))
+        sets = {
+            HELD_OUT_CENTROID: EvaluationSet(lambda: centroid._loader(HELD_OUT, train=False)),
+            **({HELD_OUT: EvaluationSet(lambda: truth._loader(HELD_OUT, train=False))} if self.simulated else {}),
+            **{scene: EvaluationSet(lambda s=scene: truth._loader(s, train=False)) for scene in self.scenes},
+            **{CONTINUOUS[scene]: EvaluationSet(continuous=(str(self.converted["ground_truth"]), scene))
+               for scene in self.scenes},
+            SELECTION_CENTROID: EvaluationSet(lambda: centroid._loader(SELECTION, train=False)),
+            **({SELECTION: EvaluationSet(lambda: truth._loader(SELECTION, train=False))} if self.simulated else {}),
+        }
+        transform = self.fitted_noise(row, name)
+        if transform is not None:  # every batch with the noise fitted on the training split
+            sets = {split: EvaluationSet(windows=None if s.windows is None else (lambda w=s.windows: map(transform, w())),
+                                         continuous=s.continuous, transform=transform) for split, s in sets.items()}
+        if self.simulated and name in CALIBRATED:
+            model = RadarDetection() if measurement == "detections" else getattr(row.estimator, "measurement", None)
+            scaled = transform if transform is not None else (lambda b: b)
+
+            def calibration():  # the noise drawn from the R the row is given
+                generator = torch.Generator().manual_seed(self.data_seed)
+                return (calibration_batch(scaled(b), generator, model) for b in truth._loader(HELD_OUT, train=False))
+            sets[CALIBRATION] = EvaluationSet(calibration)
+        if row.needs_truth:  # its targets must hold the true acceleration
+            sets = {split: s for split, s in sets.items() if not split.endswith("_centroid")}
+        return sets
+
+
 def run_study(preset: str = "default", out: str | Path = "study", seed: int = 0, data: str | None = None,
-              progress: bool = True, precision: str = "float32") -> dict:
+              progress: bool = True, precision: str = "float32", seeds: int | None = None,
+              threads: int | None = 1) -> dict:
     """Run the whole study; writes ``out/report.md``, ``out/metrics.json``, ``out/figures/``.
 
-    ``precision`` is the dtype every estimator computes in (``float32`` or ``float64``).
+    ``seeds`` seeds are run (default: the preset's), the i-th with data seed ``seed + i`` (its
+    own simulated world, in ``out/seed_<data seed>/``, and its calibration noise) and
+    initialisation and training seed ``1000 + seed + i`` (KalmanNet's weights, the data
+    order). A real source (``data``) is converted once, into ``out/``; its seeds differ in
+    their initialisation and training only. The rows that are not trained are the same
+    estimator on every seed: each is evaluated once, over every seed's sets together
+    (:func:`evaluate_sets`). metrics.json's ``results[estimator][split][metric]`` is the mean
+    over seeds, ``<metric>_per_seed`` beside it each seed's value. ``precision`` is the dtype
+    every estimator computes in (``float32`` or ``float64``); ``threads`` torch's intra-op
+    threads while the study runs (None: leave torch's setting).
     Returns the metrics.json content.
     """
-    from recipes.report import write_atomically, write_report
-
     if preset not in PRESETS:
         raise ValueError(f"preset: {preset!r}, expected one of {sorted(PRESETS)}")
     if precision not in ("float32", "float64"):
         raise ValueError(f"precision: {precision!r}, expected 'float32' or 'float64'")
+    _count("seed", seed, 0)
+    n_seeds = PRESETS[preset].seeds if seeds is None else _count("seeds", seeds, 1)
+    if threads is not None:
+        _count("threads", threads, 1)
+    before = torch.get_num_threads()
+    try:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        return _run_study(preset, Path(out), seed, n_seeds, data, progress, precision)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None, progress: bool, precision: str) -> dict:
+    from recipes.report import write_atomically, write_report
+
     config, dtype = PRESETS[preset], getattr(torch, precision)
-    out = Path(out)
+    data_seeds = [seed + i for i in range(n_seeds)]
+    init_seeds = [INIT_SEED_OFFSET + s for s in data_seeds]
     out.mkdir(parents=True, exist_ok=True)
-    clock, started = Stopwatch(), time.perf_counter()
-    converted = prepare_data(out, config, seed, data, clock)
-    manifest = read_manifest(str(converted["ground_truth"]))
-    simulated = manifest["targets"]["ground_truth"] > 0
-    scenes = [s for s in SCENES if manifest["splits"].get(s, {}).get("windows", 0) > 0]
-
-    made: dict[tuple, RadarClusterDataModule] = {}
-
-    def datamodule(targets: str, batch_size: int, measurement: str = "cartesian") -> RadarClusterDataModule:
-        """One checked data module per (targets, batch size, measurement form), shared by training and evaluation."""
-        key = (targets, batch_size, measurement)
-        if key not in made:
-            made[key] = RadarClusterDataModule(str(converted[targets]), batch_size=batch_size, seed=seed, generate=False,
-                                               test_splits=[HELD_OUT, *scenes], pin_memory=False, precision=precision,
-                                               measurement=measurement)
-            made[key].setup("test")
-        return made[key]
-
-    def evaluation_sets(measurement: str, model, batch_size: int) -> dict[str, Callable]:
-        """Each evaluation split's batches, with the measurement in the form ``measurement``."""
-        centroid, truth = (datamodule(t, batch_size, measurement) for t in ("centroid", "ground_truth"))
-        sets = {
-            HELD_OUT_CENTROID: lambda: centroid._loader(HELD_OUT, train=False),
-            **({HELD_OUT: lambda: truth._loader(HELD_OUT, train=False)} if simulated else {}),
-            **{scene: (lambda s=scene: truth._loader(s, train=False)) for scene in scenes},
-            **{CONTINUOUS[scene]: (lambda s=scene: [continuous_tracks(str(converted["ground_truth"]), s, dtype,
-                                                                      measurement=measurement)]) for scene in scenes},
-        }
-        if simulated:
-            def calibration():
-                generator = torch.Generator().manual_seed(seed)
-                return (calibration_batch(b, generator, model) for b in truth._loader(HELD_OUT, train=False))
-            sets[CALIBRATION] = calibration
-        return sets
-
-    # The filters on raw detections run the torch step (the kernels compute the Cartesian model
-    # only), whose cost is per step: they get larger batches (windows are independent).
-    batch_sets = {"cartesian": evaluation_sets("cartesian", None, config.batch_size),
-                  "detections": evaluation_sets("detections", RadarDetection(), DETECTION_BATCH_SIZE)}
-
-    rows = estimators(seed)
-    results, traces, trained, described = {}, {}, {}, {}
-    for name, row in rows.items():
-        if (row.needs_truth or row.trained_on == "ground_truth") and not simulated:
+    clock, started = Stopwatch(n_seeds), time.perf_counter()
+    worlds, converted = [], None
+    for index, (data_seed, init_seed) in enumerate(zip(data_seeds, init_seeds)):
+        clock.seed_index = index
+        _say(f"seed {index + 1} of {n_seeds}: data seed {data_seed}, initialisation and training seed {init_seed}")
+        folder = out / f"seed_{data_seed}" if data is None else out
+        if data is None or converted is None:  # a real source is the same data for every seed
+            converted = prepare_data(folder, config, data_seed, data, clock)
+        worlds.append(SeedData(index, data_seed, init_seed, folder, converted, precision))
+    simulated = worlds[0].simulated
+    rows = [estimators(world.init_seed) for world in worlds]
+    results = [{} for _ in worlds]
+    traces, trained, described = {}, {}, {}
+    for name, row in rows[0].items():
+        if (row.needs_truth or row.trained_on == "ground_truth" or row.fit_position_noise) and not simulated:
             _say(f"no ground truth in this data: the {name!r} row is left out")
             continue
-        estimator = row.estimator.double() if precision == "float64" else row.estimator
-        described[name] = repr(estimator)
-        if row.trained_on is not None:
-            imm = isinstance(estimator, IMM)
-            dm = datamodule(row.trained_on, config.imm_batch_size if imm else config.batch_size)
-            task = EstimatorTask(estimator, learning_rate=config.imm_learning_rate if imm else config.learning_rate,
-                                 precision=precision)
-            epochs = config.imm_epochs if imm else config.kalmannet_epochs
-            _say(f"training {name} against {row.trained_on} targets: up to {epochs} epoch(s) on "
-                 f"{manifest['splits']['train']['windows']} training windows, early stopping on the validation loss")
-            L.seed_everything(seed, workers=True, verbose=False)
-            trained[name] = {"targets": row.trained_on,
-                             **clock(f"train {name}", lambda: train(out, name, task, dm, epochs, config.patience, progress))}
-            estimator = task.estimator
-        estimator.eval()
-        _say(f"evaluating {name}")
-        results[name] = {}
-        for split, make in batch_sets[row.measurement].items():
-            if (split == CALIBRATION and name not in CALIBRATED) or (row.needs_truth and split == HELD_OUT_CENTROID):
-                continue
-            keep = split in CONTINUOUS.values()
-            results[name][split], trace = clock(f"evaluate {name}", lambda: evaluate(estimator, make(), keep_traces=keep))
-            if trace is not None:
-                traces.setdefault(name, {})[split] = trace
+        described[name] = repr(row.estimator.double() if precision == "float64" else row.estimator)
+        if row.trained_on is None and not row.fit_position_noise:
+            # The same estimator on every seed: rolled out once over every seed's sets.
+            estimator = (row.estimator.double() if precision == "float64" else row.estimator).eval()
+            clock.seed_index = 0
+            _say(f"evaluating {name} on the {n_seeds} seed(s) at once")
+            sets = [((world.index, split), s) for world in worlds for split, s in world.sets(row.measurement, row, name).items()]
+            keep = [(0, split) for split in CONTINUOUS.values()]
+            for (index, split), (values, trace) in clock(f"evaluate {name}", lambda: evaluate_sets(
+                    estimator, sets, row.measurement, dtype, keep, EVALUATION_WINDOWS[row.measurement])).items():
+                results[index].setdefault(name, {})[split] = values
+                if trace is not None:
+                    traces.setdefault(name, {})[split] = trace
+            continue
+        for world, seed_rows in zip(worlds, rows):
+            clock.seed_index = world.index
+            estimator = seed_rows[name].estimator
+            estimator = estimator.double() if precision == "float64" else estimator
+            if row.trained_on is not None:
+                imm = isinstance(estimator, IMM)
+                dm = world.datamodule(row.trained_on, config.imm_batch_size if imm else config.batch_size)
+                # KalmanNet's learning rate ramps up over its first epoch (EstimatorTask.warmup_steps): at the full
+                # rate from the first step, one initialisation in ten of the default data diverged.
+                first_epoch = -(-world.manifest["splits"]["train"]["windows"] // config.batch_size)
+                task = EstimatorTask(estimator, learning_rate=config.imm_learning_rate if imm else config.learning_rate,
+                                     precision=precision, warmup_steps=0 if imm else first_epoch)
+                epochs = config.imm_epochs if imm else config.kalmannet_epochs
+                _say(f"seed {world.data_seed}: training {name} against {row.trained_on} targets: up to {epochs} epoch(s) on "
+                     f"{world.manifest['splits']['train']['windows']} training windows, early stopping on the validation loss")
+                L.seed_everything(world.init_seed, workers=True, verbose=False)
+                info = clock(f"train {name}", lambda: train(world.folder, name, task, dm, epochs, config.patience, progress))
+                trained.setdefault(name, {"targets": row.trained_on, "max_epochs": epochs, "patience": config.patience,
+                                          "seeds": []})
+                trained[name]["seeds"].append({"data_seed": world.data_seed, "init_seed": world.init_seed,
+                                               **{k: v for k, v in info.items() if k not in ("max_epochs", "patience")},
+                                               "warmup_steps": task.warmup_steps})
+                estimator = task.estimator
+            estimator = estimator.eval()
+            _say(f"seed {world.data_seed}: evaluating {name}")
+            sets = list(world.sets(row.measurement, row, name).items())
+            keep = list(CONTINUOUS.values()) if world.index == 0 else []
+            for split, (values, trace) in clock(f"evaluate {name}", lambda: evaluate_sets(
+                    estimator, sets, row.measurement, dtype, keep, EVALUATION_WINDOWS[row.measurement])).items():
+                results[world.index].setdefault(name, {})[split] = values
+                if trace is not None:
+                    traces.setdefault(name, {})[split] = trace
+    manifests = [world.manifest for world in worlds]
+    names = list(dict.fromkeys(s for m in manifests for s in m["splits"]))
+
+    def by_split(values: list[dict]) -> dict[str, list]:
+        return {split: [v.get(split) for v in values] for split in names}
+
+    windows = by_split([{s: v["windows"] for s, v in m["splits"].items()} for m in manifests])
+    kept = by_split(_rounded([clusters_kept(m) for m in manifests]))
+    first = manifests[0]
     metrics = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "preset": preset,
         "seed": seed,
+        "seeds": data_seeds,
+        "init_seeds": init_seeds,
         "precision": precision,
-        "data": {"synthetic": data is None, "source": str(manifest["source"]) if data else f"simulated '{config.simulation}'",
-                 "manifest_sha256": manifest_hash(manifest), "parameters": conversion_parameters(manifest),
-                 "windows": {s: v["windows"] for s, v in manifest["splits"].items()}},
-        "config": {"study": asdict(config), "estimators": described, "trained": _rounded(trained)},
+        "data": {"synthetic": data is None, "source": str(first["source"]) if data else f"simulated '{config.simulation}'",
+                 "manifest_sha256": manifest_hash(first), "manifest_sha256_per_seed": [manifest_hash(m) for m in manifests],
+                 "parameters": conversion_parameters(first),
+                 "sequences": {s: v["sequences"] for s, v in first["splits"].items()},
+                 "windows": {s: mean_over_seeds(v) for s, v in windows.items()}, "windows_per_seed": windows,
+                 "clusters_kept": {s: mean_over_seeds(v) for s, v in kept.items()}, "clusters_kept_per_seed": kept},
+        "config": {"study": asdict(config), "estimators": described, "trained": _rounded(trained),
+                   "position_noise_scale_per_seed": {n: _rounded([w.noise_scales.get(n) for w in worlds])
+                                                     for n in dict.fromkeys(k for w in worlds for k in w.noise_scales)}},
         "versions": _versions(),
-        "results": _rounded(results),
+        "results": combine_seeds([_rounded(r) for r in results]),
     }
-    clock("report", lambda: write_report(out, metrics, traces, clock.seconds))
+    clock.seed_index = 0
+    clock("report", lambda: write_report(out, metrics, traces, clock.seconds, clock.per_seed))
     total = time.perf_counter() - started
-    timings = {"total_seconds": round(total, 1), "stages": {k: round(v, 1) for k, v in clock.seconds.items()}}
+    timings = {"total_seconds": round(total, 1), "stages": {k: round(v, 1) for k, v in clock.seconds.items()},
+               "stages_per_seed": {k: [round(x, 1) for x in v] for k, v in clock.per_seed.items()}}
     write_atomically(out / "timings.json", json.dumps(timings, indent=1, sort_keys=True))
+    width = max(map(len, clock.seconds))
+    _say("time of each stage, all seeds (each seed's; an untrained row's evaluation of every seed at once counts "
+         "as the first's):\n" + "\n".join(
+             f"  {stage:<{width}}  {seconds:7.1f} s  ({', '.join(f'{x:.1f}' for x in clock.per_seed[stage])})"
+             for stage, seconds in clock.seconds.items()))
     _say(f"done in {total:.0f} s: {out / 'report.md'}")
     return metrics
+
+
+def mean_over_seeds(values: list):
+    """The mean of one number's per-seed values, to the report's four digits; None where a
+    seed lacks it (a mean over some of the seeds would not be the mean over seeds). It is
+    computed from the rounded per-seed values that metrics.json holds beside it.
+
+    Example:
+        >>> mean_over_seeds([1.0, 2.0, 4.0]), mean_over_seeds([1.0, None])
+        (2.333, None)
+    """
+    if not values or any(v is None for v in values):
+        return None
+    return _rounded(float(sum(values)) / len(values))
+
+
+def combine_seeds(runs: list[dict]) -> dict:
+    """Each seed's ``results[estimator][split][metric]`` (rounded) -> their mean over seeds
+    (:func:`mean_over_seeds`), with ``<metric>_per_seed`` (the seeds' values in seed order,
+    None where a seed lacks it) beside each metric.
+
+    Example:
+        >>> combine_seeds([{"IMM": {"test": {"position_rmse": 1.0}}}, {"IMM": {"test": {"position_rmse": 2.0}}}])
+        {'IMM': {'test': {'position_rmse': 1.5, 'position_rmse_per_seed': [1.0, 2.0]}}}
+    """
+    combined = {}
+    for name in dict.fromkeys(n for run in runs for n in run):
+        combined[name] = {}
+        for split in dict.fromkeys(s for run in runs for s in run.get(name, {})):
+            entry = {}
+            for metric in dict.fromkeys(m for run in runs for m in run.get(name, {}).get(split, {})):
+                values = [run.get(name, {}).get(split, {}).get(metric) for run in runs]
+                entry[metric] = mean_over_seeds(values)
+                entry[f"{metric}_per_seed"] = values
+            combined[name][split] = entry
+    return combined
 
 
 def _rounded(value):
     """Four significant digits: the report prints exactly these numbers."""
     if isinstance(value, dict):
         return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
     if isinstance(value, float):
         return float(f"{value:.4g}") if value == value else None
     return value
@@ -380,15 +670,32 @@ def _rounded(value):
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="kalmanbench study", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    parser.add_argument("--data", help="a RadarScenes root to use instead of the simulator")
-    parser.add_argument("--out", default="study", help="output folder (report.md, metrics.json, figures/)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                        help="run size: smoke (2 seeds, about 1 minute, the tests'), default (3 seeds, about 9 "
+                             "minutes on 2 shared CPU cores), paper (the paper's sizes; meant for a GPU) "
+                             "(default: %(default)s)")
+    parser.add_argument("--data",
+                        help="a RadarScenes root to use instead of the simulator (default: simulate each seed's "
+                             "world into OUT/seed_<data seed>/raw)")
+    parser.add_argument("--out", default="study",
+                        help="output folder (report.md, metrics.json, figures/) (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the first seed: seed i (from 0) simulates its world and draws its calibration noise "
+                             "with SEED + i, and initialises and trains (weights, data order) with 1000 + SEED + i "
+                             "(default: %(default)s)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="how many seeds to run, each its own simulated world and initialisation; the report "
+                             "gives each number's mean and range over them (default: the preset's: "
+                             + ", ".join(f"{name} {p.seeds}" for name, p in PRESETS.items()) + ")")
     parser.add_argument("--precision", choices=("float32", "float64"), default="float32",
-                        help="the dtype every estimator computes in")
+                        help="the dtype every estimator computes in (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch's intra-op threads while the study runs: its work is many small steps, which more "
+                             "threads only slow down (on the 2-core VM, shared, 3-6x) (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    from recipes.cli import run_reporting_user_errors
+    from recipes.errors import run_reporting_user_errors
 
     return run_reporting_user_errors("study", lambda: run_study(args.preset, args.out, args.seed, args.data,
-                                                                progress=not args.no_progress, precision=args.precision))
+                                                                progress=not args.no_progress, precision=args.precision,
+                                                                seeds=args.seeds, threads=args.threads))

@@ -74,6 +74,12 @@ class EstimatorTask(L.LightningModule):
             or gradient is not finite is skipped on every rank, and counted.
         precision: ``float32`` or ``float64``: the estimator computes in this dtype
             (linked to the DataModule's in the CLI).
+        warmup_steps: optimiser steps over which the learning rate ramps linearly up to
+            ``learning_rate`` (from ``learning_rate / warmup_steps``); 0: none. Adam's first
+            step moves every weight by about the learning rate, all in the direction of its
+            gradient's sign: from KalmanNet's zero initial gain that can jump to an unstable
+            closed loop whose every later gradient is non-finite (one of ten initialisations
+            of the study's default data at 1e-3, measured).
         test_names: names of the test dataloaders, for metric names (linked to the
             DataModule's ``test_splits`` in the CLI).
 
@@ -97,6 +103,7 @@ class EstimatorTask(L.LightningModule):
         max_grad_norm: float | None = 1.0,
         precision: str = "float32",
         test_names: list[str] | None = None,
+        warmup_steps: int = 0,
     ) -> None:
         super().__init__()
         if not isinstance(estimator, Estimator):
@@ -109,6 +116,9 @@ class EstimatorTask(L.LightningModule):
         self.estimator = estimator.double() if precision == "float64" else estimator
         self.loss = loss if loss is not None else DistanceWeightedLoss(step_mask_key=keys.STEP_MASK)
         self.learning_rate, self.weight_decay, self.max_grad_norm = learning_rate, weight_decay, max_grad_norm
+        if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
+            raise ValueError(f"warmup_steps: {warmup_steps!r}, expected an integer >= 0 (optimiser steps; 0: no warm-up)")
+        self.warmup_steps = warmup_steps
         self.test_names = list(test_names) if test_names else ["test"]
         self.automatic_optimization = False  # finite guards and clipping need the step in hand
         self.val_metrics = EstimationMetrics()
@@ -180,8 +190,10 @@ class EstimatorTask(L.LightningModule):
 
     def on_train_epoch_start(self) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)
-        if hasattr(datamodule, "set_epoch"):
+        if hasattr(datamodule, "set_epoch"):  # each epoch its own shuffle order
             datamodule.set_epoch(self.current_epoch)
+        self._epoch_skipped = {}
+        self._epoch_batches = 0
 
     def training_step(self, batch: TensorDictBase, batch_idx: int):
         optimiser = self.optimizers()
@@ -199,6 +211,9 @@ class EstimatorTask(L.LightningModule):
         if not self._all_ranks(math.isfinite(norm.item())):
             optimiser.zero_grad(set_to_none=True)
             return self._skip("gradient")
+        if self.warmup_steps:  # the learning rate ramps up linearly over the first warmup_steps steps
+            for group in getattr(optimiser, "optimizer", optimiser).param_groups:
+                group["lr"] = self.learning_rate * min(1.0, (self.global_step + 1) / self.warmup_steps)
         optimiser.step()
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch.batch_size[0])
         self.log("train/grad_norm", norm.detach(), batch_size=batch.batch_size[0])
@@ -210,10 +225,6 @@ class EstimatorTask(L.LightningModule):
         self.log("train/skipped_steps", float(self.skipped_steps))
         self.print(f"step {self.global_step}: non-finite {what}, optimiser step skipped")
         return None
-
-    def on_train_epoch_start(self) -> None:
-        self._epoch_skipped: dict[str, int] = {}
-        self._epoch_batches = 0
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         self._epoch_batches += 1

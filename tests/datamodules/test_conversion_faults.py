@@ -190,10 +190,10 @@ def test_an_unknown_category_is_named_with_the_known_ones(root, tmp_path, capsys
     content = json.loads(path.read_text())
     content["sequences"]["sequence_2"]["category"] = "tset"
     path.write_text(json.dumps(content))
-    assert layout.SEQUENCE_CATEGORIES == ("train", "validation", "eight", "follow")
+    assert layout.SEQUENCE_CATEGORIES == ("train", "validation", "test", "eight", "follow")
     with pytest.raises(RadarScenesFormatError, match=r"sequences\.json: field 'sequences\.sequence_2\.category': expected "
-                                                     r"one of the known categories \['train', 'validation', 'eight', "
-                                                     r"'follow'\]; found 'tset'"):
+                                                     r"one of the known categories \['train', 'validation', 'test', "
+                                                     r"'eight', 'follow'\]; found 'tset'"):
         RadarScenes(root)
     dst = tmp_path / "c"
     assert main(["convert", str(root), str(dst), "--no-progress"]) == 1

@@ -43,10 +43,14 @@ def test_splits_keep_the_test_drives_apart(smoke_clusters):
     dst, manifest = smoke_clusters
     assert manifest["splits"]["eight"]["sequences"] == ["sequence_eight"]
     assert manifest["splits"]["follow"]["sequences"] == ["sequence_follow"]
+    assert manifest["splits"]["test"]["sequences"] == ["sequence_4"]
     arrays = _all(dst)
     train_val = set(arrays["train"]["sequence"]) | set(arrays["validation"]["sequence"])
     assert not train_val & {"sequence_eight", "sequence_follow"}
-    assert set(arrays["train"]["sequence"]).isdisjoint(arrays["validation"]["sequence"])
+    # train, validation and test: disjoint by sequence (so by track, window and scan).
+    by_split = {split: set(arrays[split]["sequence"]) for split in ("train", "validation", "test")}
+    assert all(by_split.values())
+    assert not by_split["train"] & by_split["validation"] and not (by_split["train"] | by_split["validation"]) & by_split["test"]
     ids = np.concatenate([a["window_id"] for a in arrays.values()])
     assert len(np.unique(ids)) * 20 == len(ids)  # unique across the dataset, K rows each
     for split, a in arrays.items():
@@ -154,6 +158,89 @@ def test_padded_tails_are_masked(smoke_root, tmp_path):
     assert np.all(np.diff(windows.astype(int), axis=1) <= 0)
     assert windows.sum(1).min() >= 5
     assert manifest["points"]["read"] == manifest["points"]["kept"] + sum(manifest["points"]["dropped"].values())
+
+
+def test_pad_splits_keep_the_short_tracks_and_tails_of_those_splits_only(smoke_root, smoke_clusters, tmp_path):
+    """``pad_splits`` pads the tails of the held-out splits (the study's test split and drives)
+    whatever ``tail`` says: they keep at least 95% of their clusters, the other splits are
+    converted exactly as with ``tail="drop"``."""
+    padded = ("test", "eight", "follow")
+    manifest = convert_dataset(smoke_root, tmp_path / "p", window=20, min_tail=3, pad_splits=padded)
+    assert manifest["parameters"]["pad_splits"] == list(padded)
+    dropped = smoke_clusters[1]
+    for split, entry in manifest["splits"].items():
+        kept = entry["clusters_in_windows"] / entry["clusters"]
+        assert entry["clusters"] == dropped["splits"][split]["clusters"]
+        if split in padded:
+            assert kept >= 0.95, split
+            assert entry["clusters_in_windows"] >= dropped["splits"][split]["clusters_in_windows"], split
+        else:
+            assert entry["clusters_in_windows"] == dropped["splits"][split]["clusters_in_windows"], split
+            assert pq.read_table(tmp_path / "p" / split / f"{entry['sequences'][0]}.parquet").equals(
+                pq.read_table(smoke_clusters[0] / split / f"{entry['sequences'][0]}.parquet")), split
+    test = as_arrays(read_split(tmp_path / "p", "test"))
+    windows = test["step_mask"].reshape(-1, 20)
+    assert not windows.all() and windows.sum(1).min() >= 3  # padded windows, each with >= min_tail steps
+    with pytest.raises(ValueError, match="pad_splits must be a tuple of split names"):
+        convert_dataset(smoke_root, tmp_path / "q", window=20, pad_splits=("tset",))
+
+
+def test_the_cli_passes_pad_splits_and_test_from_validation(smoke_root, tmp_path, capsys):
+    from datamodules.cli import main
+
+    dst = tmp_path / "cli"
+    assert main(["convert", str(smoke_root), str(dst), "--window", "20", "--min-tail", "3", "--pad-split", "test",
+                 "--pad-split", "eight", "--sequence", "sequence_4", "--no-progress"]) == 0
+    manifest = json.loads((dst / "manifest.json").read_text())
+    assert manifest["parameters"]["pad_splits"] == ["test", "eight"] and manifest["parameters"]["min_tail"] == 3
+    assert main(["convert", str(smoke_root), str(tmp_path / "refused"), "--test-from-validation", "--no-progress"]) == 1
+    assert "has test sequences already" in capsys.readouterr().err
+
+
+def _write_sequences(root, categories: dict[str, str]):
+    (root / "data").mkdir(parents=True)
+    entries = {name: {"category": category} for name, category in categories.items()}
+    (root / "data" / "sequences.json").write_text(json.dumps({"n_sequences": len(entries), "sequences": entries}))
+    return RadarScenes(root)
+
+
+def test_a_source_without_test_sequences_splits_validation_every_other_sequence(tmp_path):
+    """Real RadarScenes has train and validation only: with ``test_from_validation`` the 2nd,
+    4th, ... validation sequence in natural name order become ``test`` (sequence_2 before
+    sequence_10), the others stay ``validation``."""
+    from datamodules.convert import sequence_splits
+
+    names = {"sequence_1": "train", "sequence_10": "validation", "sequence_2": "validation", "sequence_7": "train",
+             "sequence_3": "validation", "sequence_21": "validation", "sequence_4": "validation"}
+    dataset = _write_sequences(tmp_path / "real", names)
+    assert sequence_splits(dataset) == names  # by default, each sequence's category
+    splits = sequence_splits(dataset, test_from_validation=True)
+    # validation in natural order: 2, 3, 4, 10, 21 -> validation 2, 4, 21; test 3, 10.
+    assert {n for n, s in splits.items() if s == "validation"} == {"sequence_2", "sequence_4", "sequence_21"}
+    assert {n for n, s in splits.items() if s == "test"} == {"sequence_3", "sequence_10"}
+    assert {n for n, s in splits.items() if s == "train"} == {"sequence_1", "sequence_7"}
+    with pytest.raises(ValueError, match="at least two validation sequences"):
+        sequence_splits(_write_sequences(tmp_path / "one", {"sequence_1": "train", "sequence_2": "validation"}), True)
+    with pytest.raises(ValueError, match="has test sequences already"):
+        sequence_splits(_write_sequences(tmp_path / "own", {"sequence_1": "validation", "sequence_2": "validation",
+                                                            "sequence_3": "test"}), True)
+
+
+def test_test_from_validation_converts_every_other_validation_sequence_into_test(smoke_root, tmp_path):
+    real = tmp_path / "real"
+    shutil.copytree(smoke_root / "data", real / "data")
+    path = real / "data" / "sequences.json"
+    content = json.loads(path.read_text())
+    for entry in content["sequences"].values():  # as real RadarScenes: no test category
+        entry["category"] = "validation" if entry["category"] == "test" else entry["category"]
+    path.write_text(json.dumps(content))
+    with pytest.warns(UserWarning):  # no simulation.json: the default noise
+        manifest = convert_dataset(real, tmp_path / "c", window=20, test_from_validation=True,
+                                   sequences=["sequence_3", "sequence_4"])
+    assert manifest["splits"]["validation"]["sequences"] == ["sequence_3"]
+    assert manifest["splits"]["test"]["sequences"] == ["sequence_4"]
+    assert set(as_arrays(read_split(tmp_path / "c", "test"))["split"]) == {"test"}
+    assert manifest["parameters"]["test_from_validation"] is True
 
 
 def _tables(dst):
@@ -297,12 +384,13 @@ def test_contour_offset_variance_is_that_of_a_point_on_the_perimeter(smoke_root,
         np.linalg.cholesky(cov.astype(np.float32))  # positive definite even in float32
 
 
-def test_centroid_targets_on_train_and_validation_only(smoke_root, tmp_path):
+def test_centroid_targets_on_train_validation_and_test_only(smoke_root, tmp_path):
     convert_dataset(smoke_root, tmp_path / "c", window=20, targets="centroid",
-                    sequences=["sequence_1", "sequence_eight"])
-    train = as_arrays(read_split(tmp_path / "c", "train"))
-    assert np.all(train["target_source"][train["step_mask"]] == schema.TARGET_CENTROID)
-    assert not train["target_mask"][:, 2:].any()
+                    sequences=["sequence_1", "sequence_4", "sequence_eight"])
+    for split in ("train", "test"):  # the held-out test split is scored against centroids too (Table I)
+        held = as_arrays(read_split(tmp_path / "c", split))
+        assert np.all(held["target_source"][held["step_mask"]] == schema.TARGET_CENTROID), split
+        assert not held["target_mask"][:, 2:].any()
     eight = as_arrays(read_split(tmp_path / "c", "eight"))  # a test drive keeps its ground truth
     assert np.all(eight["target_source"] == schema.TARGET_GROUND_TRUTH) and eight["target_mask"].all()
 

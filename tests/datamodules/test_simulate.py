@@ -30,9 +30,10 @@ def _tracks(path):
 def test_layout_and_metadata(smoke_root):
     data = smoke_root / "data"
     sequences = json.loads((data / "sequences.json").read_text())
-    assert sequences["n_sequences"] == len(sequences["sequences"]) == 5
+    assert sequences["n_sequences"] == len(sequences["sequences"]) == 6
     assert sequences["sequences"]["sequence_eight"]["category"] == "eight"
     assert sequences["sequences"]["sequence_follow"]["category"] == "follow"
+    assert sequences["sequences"]["sequence_4"]["category"] == "test"
     assert json.loads((data / "sensors.json").read_text())["radar_3"] == {"x": 3.86, "y": 0.70, "yaw": 0.436}
     for name in sequences["sequences"]:
         assert {p.name for p in (data / name).iterdir()} == {"radar_data.h5", "scenes.json", "camera"}
@@ -41,6 +42,7 @@ def test_layout_and_metadata(smoke_root):
     assert meta["noise"] == RadarNoise().to_dict()
     assert meta["manoeuvres"]["brake"] == int(Manoeuvre.BRAKE)
     assert meta["splits"]["eight"] == ["sequence_eight"]
+    assert meta["splits"]["test"] == ["sequence_4"] and meta["splits"]["validation"] == ["sequence_3"]
     # Rerunning with the same arguments returns the finished dataset; other ones refuse.
     assert simulate_dataset(smoke_root, "smoke", 0) == smoke_root
     with pytest.raises(FileExistsError):
@@ -126,6 +128,39 @@ def test_sequences_are_deterministic_per_seed():
     c = simulate_sequence("s", "traffic", [6, 0], preset, 6.0, 0)
     assert a[0].tobytes() == b[0].tobytes()
     assert a[0].tobytes() != c[0].tobytes()
+
+
+def test_the_test_split_is_drawn_like_validation_with_its_own_seeds():
+    """Held-out test sequences: ordinary traffic of validation's length, numbered after it,
+    last in the plan, so each draws its own seed (seed, index) and every earlier sequence keeps
+    the seed (its position) it had before the test split existed."""
+    for preset in PRESETS.values():
+        plan = sequence_plan(preset)
+        categories = [c for _, c, _, _ in plan]
+        assert categories.count("test") == preset.n_test == preset.n_validation
+        assert categories[: preset.n_train + preset.n_validation + 2] == (
+            ["train"] * preset.n_train + ["validation"] * preset.n_validation + ["eight", "follow"])
+        tests = [(name, kind, duration) for name, c, kind, duration in plan if c == "test"]
+        first = preset.n_train + preset.n_validation
+        assert tests == [(f"sequence_{first + j + 1}", "traffic", preset.duration_s) for j in range(preset.n_test)]
+        assert len({name for name, _, _, _ in plan}) == len(plan)
+    preset = PRESETS["smoke"]
+    index = [name for name, _, _, _ in sequence_plan(preset)].index("sequence_4")
+    validation = simulate_sequence("v", "traffic", [0, 2], preset, 6.0, 0)
+    test = simulate_sequence("v", "traffic", [0, index], preset, 6.0, 0)
+    assert validation[0].tobytes() != test[0].tobytes()  # its own world
+
+
+def test_a_simulation_with_other_preset_sizes_is_not_reused(tmp_path):
+    import dataclasses
+
+    out = simulate_dataset(tmp_path / "sim", "smoke", 3)
+    marker = out / "ground_truth" / "simulation.json"
+    meta = json.loads(marker.read_text())
+    meta["preset_sizes"] = dataclasses.asdict(dataclasses.replace(PRESETS["smoke"], n_test=0))  # before the test split
+    marker.write_text(json.dumps(meta))
+    with pytest.raises(FileExistsError, match="made with other sizes"):
+        simulate_dataset(out, "smoke", 3)
 
 
 def test_figure_eight_is_periodic_and_follow_keeps_a_gap():

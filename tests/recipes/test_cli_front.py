@@ -33,21 +33,21 @@ def test_a_study_folder_made_with_another_seed_is_refused(tmp_path, capsys):
     from datamodules.simulate import simulate_dataset
     from recipes.study import main as study_main
 
-    simulate_dataset(tmp_path / "S" / "raw", preset="smoke", seed=1)
-    assert study_main(["--preset", "smoke", "--seed", "0", "--out", str(tmp_path / "S"), "--no-progress"]) == 1
+    simulate_dataset(tmp_path / "S" / "seed_0" / "raw", preset="smoke", seed=1)  # data seed 0's folder, made with seed 1
+    assert study_main(["--preset", "smoke", "--seed", "0", "--seeds", "1", "--out", str(tmp_path / "S"), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert "seed 1" in err and "seed 0" in err and "another --out" in err
-    assert not (tmp_path / "S" / "report.md").exists() and not (tmp_path / "S" / "clusters").exists()
+    assert not (tmp_path / "S" / "report.md").exists() and not list((tmp_path / "S").rglob("clusters*"))
 
 
 def test_data_commands_show_progress_with_totals_and_wall_time(tmp_path, capsys):
     assert main(["data", "simulate", str(tmp_path / "raw"), "--preset", "smoke"]) == 0
     captured = capsys.readouterr()
-    assert "simulating" in captured.err and "5/5" in captured.err
+    assert "simulating" in captured.err and "6/6" in captured.err  # smoke: 2 train, 1 validation, 1 test, 2 drives
     assert "start-up included" in captured.out
     assert main(["data", "convert", str(tmp_path / "raw"), str(tmp_path / "c"), "--window", "20"]) == 0
     captured = capsys.readouterr()
-    assert "converting" in captured.err and "5/5" in captured.err
+    assert "converting" in captured.err and "6/6" in captured.err
     assert "start-up included" in captured.out
 
 

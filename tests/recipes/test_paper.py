@@ -12,6 +12,8 @@ from recipes.paper import (
     headline_conclusions,
     load_paper_tables,
     paper_comparison,
+    seed_results,
+    with_range,
 )
 
 TABLE_I_METRICS = {"position_rmse", "mae_x", "mae_y", "sigma_x", "sigma_y"}
@@ -68,7 +70,8 @@ def test_the_papers_own_numbers_agree_with_every_claim(paper):
     conclusions = headline_conclusions(paper)
     assert len(conclusions) == 9
     assert [c["agrees"] for c in conclusions] == [True] * 9
-    assert all(set(c) == {"claim", "paper", "study", "agrees"} for c in conclusions)
+    assert all(set(c) == {"claim", "paper", "study", "agrees", "verdict"} for c in conclusions)
+    assert {c["verdict"] for c in conclusions} == {"agrees"}
     assert conclusions[0]["paper"] == "IMM 1.08 < KalmanNet 1.23"
     assert conclusions[4]["paper"] == "IMM 0.45 < KalmanNet 1.59"
     # The paper's "almost every": counted from its tables (σ y ties on eight, y loses twice on follow).
@@ -85,7 +88,7 @@ def test_swapping_kalmannet_and_imm_flips_the_rmse_claims(paper):
     assert conclusions[6]["agrees"] is True
     assert conclusions[7]["study"] == "IMM lower on 0 of 12 MAE/σ components"
     assert [c["agrees"] for c in conclusions[7:]] == [False, False]
-    assert conclusions_table(conclusions).count("| no |") == 8
+    assert conclusions_table(conclusions).count("| disagrees |") == 8
 
 
 def test_a_half_of_the_components_is_enough_for_almost_every(paper):
@@ -167,3 +170,61 @@ def test_a_tie_is_not_lower(paper):
     paper["IMM"]["eight"]["position_rmse"] = paper["KalmanNet"]["eight"]["position_rmse"]
     first = headline_conclusions(paper)[0]
     assert first["study"] == "IMM 1.23 = KalmanNet 1.23" and first["agrees"] is False
+
+
+def _seeds(paper: dict, per_seed: dict[tuple[str, str, str], list[float]]) -> dict:
+    """The paper's numbers as a study of several seeds: each metric's value on every seed
+    (``per_seed`` where given, else the paper's number on each), the mean beside them."""
+    n = len(next(iter(per_seed.values())))
+    results = copy.deepcopy(paper)
+    for name, splits in results.items():
+        for split, metrics in splits.items():
+            for metric in list(metrics):
+                values = per_seed.get((name, split, metric), [metrics[metric]] * n)
+                metrics[metric] = None if None in values else sum(values) / n
+                metrics[f"{metric}_per_seed"] = values
+    return results
+
+
+def test_a_claim_the_seeds_disagree_on_is_not_resolved(paper):
+    """The study agrees or disagrees with a claim only where every seed does: made-up seeds
+    where the IMM's eight position RMSE is below KalmanNet's (1.23) on two seeds and above it
+    on the third leave that claim unresolved, even though the mean (1.2) is below."""
+    results = _seeds(paper, {("IMM", "eight", "position_rmse"): [1.0, 1.1, 1.5]})
+    first = headline_conclusions(results)[0]
+    assert first["verdict"] == "not resolved" and first["agrees"] is None
+    assert first["study"] == "IMM 1.2 < KalmanNet 1.23; holds on 2 of 3 seeds"
+    assert "| eight: the IMM's position RMSE is lower than KalmanNet's | IMM 1.08 < KalmanNet 1.23 | IMM 1.2 < KalmanNet " \
+           "1.23; holds on 2 of 3 seeds | not resolved |" in conclusions_table(headline_conclusions(results))
+    # Every other claim: the paper's numbers on every seed, so every seed agrees.
+    assert [c["verdict"] for c in headline_conclusions(results)[1:]] == ["agrees"] * 8
+    # Every seed on the other side: the study disagrees, resolved.
+    results = _seeds(paper, {("IMM", "eight", "position_rmse"): [1.3, 1.4, 1.5]})
+    first = headline_conclusions(results)[0]
+    assert first["verdict"] == "disagrees" and first["agrees"] is False
+    assert first["study"].endswith("holds on 0 of 3 seeds")
+    # The mean alone would say "agrees" here (1.2 < 1.23): the seeds (one at 1.5) do not.
+    results = _seeds(paper, {("IMM", "eight", "position_rmse"): [1.05, 1.05, 1.5],
+                             ("KalmanNet", "eight", "position_rmse"): [1.23, 1.23, 1.23]})
+    assert headline_conclusions(results)[0]["verdict"] == "not resolved"
+    # A seed without the number: unknown, not a verdict.
+    results = _seeds(paper, {("IMM", "eight", "position_rmse"): [1.0, None, 1.0]})
+    assert headline_conclusions(results)[0]["verdict"] == "–"
+
+
+def test_the_component_count_is_judged_on_every_seed(paper):
+    # Follow: the paper's IMM wins 10 of 12. On one seed KalmanNet wins five more: 5 of 12 there.
+    per_seed = {("KalmanNet", "follow", m): [paper["KalmanNet"]["follow"][m], 0.01]
+                for m in ("mae_vx", "mae_vy", "sigma_vx", "sigma_vy", "mae_ax")}
+    last = headline_conclusions(_seeds(paper, per_seed))[8]
+    assert last["verdict"] == "not resolved" and last["study"].endswith("holds on 1 of 2 seeds")
+
+
+def test_the_studys_numbers_print_with_their_range_over_seeds(paper):
+    results = _seeds(paper, {("IMM", "eight", "position_rmse"): [1.0, 1.1, 1.5]})
+    rows = _rows(paper_comparison(results), "II")
+    assert rows["RMSE position (m)"] == ["1.23", "1.23 [1.23, 1.23]", "1.08", "1.2 [1, 1.5]"]
+    assert with_range(2.0, [1.0, 3.0]) == "2 [1, 3]" and with_range(2.0, [2.0]) == "2"
+    assert with_range(None, [1.0, 3.0]) == "–" and with_range(2.0, [1.0, None]) == "2"
+    assert seed_results(results, 2)["IMM"]["eight"]["position_rmse"] == 1.5
+    assert "position_rmse_per_seed" not in seed_results(results, 2)["IMM"]["eight"]

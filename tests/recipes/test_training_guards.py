@@ -44,6 +44,9 @@ class Batches(L.LightningDataModule):
 
     val_dataloader = train_dataloader
 
+    def set_epoch(self, epoch: int) -> None:
+        self.epochs = [*getattr(self, "epochs", []), epoch]
+
 
 def _task(loss):
     return EstimatorTask(KalmanFilter(ConstantAcceleration(0.5, learnable=True)), loss=loss)
@@ -83,3 +86,9 @@ def test_a_study_row_without_a_best_checkpoint_is_an_error_naming_the_estimator(
     task = _task(NonFiniteValidation())
     with pytest.raises(ValueError, match=r"study's tuned KF \(estimators\.kalman\.KalmanFilter\) recorded no best checkpoint"):
         study.train(tmp_path, "tuned KF", task, Batches(), epochs=2, patience=2, progress=False)
+
+
+def test_every_epoch_tells_the_data_its_number_for_its_own_shuffle_order():
+    data = Batches()
+    _trainer().fit(_task(DistanceWeightedLoss()), datamodule=data)
+    assert data.epochs == [0, 1]
