@@ -32,7 +32,7 @@ def _rewrite(h5_path, dataset, transform):
 
 def test_reads_every_sequence_with_rows_matching_their_scenes(smoke_root):
     dataset = RadarScenes(smoke_root)
-    assert set(dataset.sequences.values()) == {"train", "validation", "eight", "follow"}
+    assert set(dataset.sequences.values()) == {"train", "validation", "test", "eight", "follow"}
     assert dataset.sequence_names()[:3] == ["sequence_1", "sequence_2", "sequence_3"]
     # The folder holding sequences.json works as the root too (the official data/ folder).
     assert RadarScenes(smoke_root / "data").sequences == dataset.sequences
