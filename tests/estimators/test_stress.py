@@ -12,7 +12,8 @@ from estimators import IMM, KalmanFilter, keys, rollout
 PATHS = pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
 
 
-@PATHS
+# 10,000 steps scan by scan: minutes on the torch step (the Python-bound path), so slow there.
+@pytest.mark.parametrize("native", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["native", "torch"])
 @pytest.mark.parametrize("make", [KalmanFilter, IMM], ids=["KalmanFilter", "IMM"])
 def test_float32_stays_positive_definite(make, native):
     torch.manual_seed(0)
