@@ -34,14 +34,6 @@ def _one_line_error(capsys) -> str:
     return lines[0]
 
 
-@pytest.fixture
-def in_tmp(tmp_path):
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    yield tmp_path
-    os.chdir(cwd)
-
-
 @pytest.fixture(scope="module")
 def trained(smoke_clusters, tmp_path_factory):
     """One epoch of KalmanNet (2 steps): its folder, holding ``checkpoints/last.ckpt``. Read only."""

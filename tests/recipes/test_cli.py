@@ -1,7 +1,6 @@
 """`kalmanbench fit|test|predict` on tiny data, resume, and recipe mistakes caught before training."""
 
 import math
-import os
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -12,14 +11,6 @@ from recipes.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "recipes" / "configs"
 QUIET = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false"]
-
-
-@pytest.fixture
-def in_tmp(tmp_path):
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    yield tmp_path
-    os.chdir(cwd)
 
 
 def _run(*argv):
