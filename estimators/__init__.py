@@ -1,6 +1,6 @@
 """Interchangeable state estimators sharing one tensordict schema (see estimators.keys)."""
 
-from estimators import backends, dense, keys, scan
+from estimators import backends, dense, equations, keys
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
@@ -9,7 +9,7 @@ from estimators.kalmannet import KalmanNet
 from estimators.oracle import OracleFilter
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 from estimators.rollout import rollout
-from estimators.updates import SigmaPoints
+from estimators.equations import SigmaPoints
 
 __all__ = [
     "IMM",
@@ -31,5 +31,5 @@ __all__ = [
     "dense",
     "keys",
     "rollout",
-    "scan",
+    "equations",
 ]

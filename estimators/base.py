@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data import Composite
 
-from estimators import keys, linalg
+from estimators import equations, keys
 from estimators.validation import check_carried_state, check_step_inputs
 
 
@@ -108,7 +108,7 @@ class Estimator(TensorDictModuleBase):
         inputs, ``carry`` the previous step's ``state_keys`` or empty, ``extras`` the sequence's
         ``extra_in_keys`` flat ``[N, T, ...]``; at least the outputs in ``wanted``, None: all),
         or None where there is none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
-        step-by-step reference where it raises :class:`~estimators.linalg.Unfactorable`.
+        step-by-step reference where it raises :class:`~estimators.equations.Unfactorable`.
         Estimators without one keep this default."""
         return None
 
@@ -119,7 +119,7 @@ class Estimator(TensorDictModuleBase):
         inputs, carry, extras = self._flat_sequence(sequence, state)
         try:
             outputs = self.differentiable_sequence(*inputs, carry, wanted, extras)
-        except linalg.Unfactorable:  # the reference step repairs such tracks in float64
+        except equations.Unfactorable:  # the reference step repairs such tracks in float64
             return None
         if outputs is None:
             return None
@@ -134,7 +134,7 @@ class Estimator(TensorDictModuleBase):
         out = self._differentiable_sequence(sequence, state, [*wanted, *self.factorable_keys] if repairs else wanted)
         if out is None or not repairs:
             return out
-        if not all(bool(linalg.is_positive_definite(out[k]).all()) for k in self.factorable_keys):
+        if not all(bool(equations.is_positive_definite(out[k]).all()) for k in self.factorable_keys):
             return None
         return {k: out[k] for k in wanted}
 
@@ -213,27 +213,42 @@ class Estimator(TensorDictModuleBase):
         (None: all of :attr:`out_keys`)."""
         wanted = self.out_keys if out_keys is None else list(out_keys)
         self._check_sequence(sequence, state)  # once for the whole sequence: no path checks a step again
-        # Without gradients the kernels, else (CUDA, no compiler, the oracle) the whole-sequence
-        # torch path; with gradients that path; step by step where neither applies.
+        # Without gradients the kernels, else (or with gradients) the whole-sequence form;
+        # the steps one by one where neither applies.
+        fast = None
         if not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
             fast = self._native_sequence(sequence, state, wanted)
-            if fast is None and self.native:
+            if fast is None:
                 fast = self._whole_sequence_checked(sequence, state, wanted)
         else:
             fast = self._differentiable_sequence(sequence, state, wanted)
+        if fast is None and type(self).forward is Estimator.forward:
+            fast = self._step_loop(sequence, state, wanted)
         if fast is not None:
             return TensorDict({k: fast[k] for k in wanted}, batch_size=sequence.batch_size, device=sequence.device)
-        outputs, carried = [], state
-        # A subclass with its own forward keeps it; the base one skips the step check done above.
-        step_of = self if type(self).forward is not Estimator.forward else lambda td: self._step_tensordict(td, False)
+        outputs, carried = [], state  # a subclass with its own forward keeps it, one tensordict a step
         for t in range(sequence.batch_size[-1]):
             step = sequence[..., t].select(*keys.STEP_INPUT_KEYS, *self.extra_in_keys, strict=False)
             if carried is not None:
                 step.update(carried)
-            out = step_of(step)
+            out = self(step)
             carried = out.select(*self.state_keys)
             outputs.append(out.select(*wanted))
         return torch.stack(outputs, dim=sequence.batch_dims - 1)
+
+    def _step_loop(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict:
+        """The steps one by one on plain tensors (:meth:`_step_tensors`), the state carried in a
+        dict: what a rollout costs beyond the steps themselves is one slice and one stack per key."""
+        (z, R, mask, dt, is_init), carried, extras = self._flat_sequence(sequence, state)
+        outputs = {k: [] for k in wanted}
+        for t in range(z.shape[1]):
+            step_state = {**carried, **{k: v[:, t] for k, v in extras.items()}}
+            out = self._step_tensors((z[:, t], R[:, t], mask[:, t], dt[:, t], is_init[:, t]), step_state)
+            carried = {k: out[k] for k in self.state_keys}
+            for k in wanted:
+                outputs[k].append(out[k])
+        batch = sequence.batch_size
+        return {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in outputs.items()}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._step_tensordict(tensordict, self.validate)
@@ -250,14 +265,19 @@ class Estimator(TensorDictModuleBase):
             tensordict.get(keys.DT),
             tensordict.get(keys.IS_INIT)[..., 0],
         )
+        for key, value in self._step_tensors(inputs, state).items():
+            tensordict.set(key, value)
+        return tensordict
+
+    def _step_tensors(self, inputs: tuple, state: dict) -> dict:
+        """One step on plain tensors: the kernel where it serves, else :meth:`step` (compiled
+        with ``compile``), its unfactorable float32 tracks redone in float64."""
         outputs = self.native_step(inputs, state) if self.native else None
         if outputs is None:
             outputs = self._run_step(inputs, state)
             if self.float64_fallback and inputs[0].dtype != torch.float64:
                 outputs = self._recompute_unfactorable(inputs, state, outputs)
-        for key, value in outputs.items():
-            tensordict.set(key, value)
-        return tensordict
+        return outputs
 
     def _run_step(self, inputs: tuple, state: dict) -> dict:
         if not self.compile:
@@ -278,7 +298,7 @@ class Estimator(TensorDictModuleBase):
             return outputs
         bad = torch.zeros(batch, dtype=torch.bool, device=inputs[0].device)
         for key in self.factorable_keys:
-            bad = bad | ~linalg.is_positive_definite(outputs[key]).reshape(*batch, -1).all(-1)
+            bad = bad | ~equations.is_positive_definite(outputs[key]).reshape(*batch, -1).all(-1)
         if not bad.any():
             return outputs
 

@@ -2,7 +2,7 @@
 
 A filter that is worth running is more accurate than the measurements it is fed. This
 "estimator" reports each step's points fused into one measurement (their information-
-weighted mean and its covariance, :func:`~estimators.linalg.fused_measurement`), with no
+weighted mean and its covariance, :func:`~estimators.equations.fused_measurement`), with no
 motion model at all; for the paper's protocol that is the cluster's mean detection and its
 Doppler velocity. A step without points holds the last one. It cannot know an
 acceleration and says so (NaN, not known).
@@ -17,7 +17,7 @@ import torch
 from estimators import keys
 from estimators.base import Estimator
 from estimators.kalman import schema_outputs
-from estimators.linalg import fused_measurement
+from estimators.equations import fused_measurement
 
 
 class MeasurementBaseline(Estimator):

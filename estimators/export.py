@@ -29,7 +29,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from estimators import keys, linalg
+from estimators import equations, keys
 from estimators.base import Estimator
 
 # Tracks the example inputs hold while tracing; any count >= 2 runs the program (export
@@ -103,7 +103,7 @@ class StepProgram(nn.Module):
         estimator = self.estimator
         bad = torch.zeros(outputs[keys.POSTERIOR_COVARIANCE].shape[:-2], dtype=torch.bool, device=inputs[0].device)
         for key in estimator.factorable_keys:
-            bad = bad | ~linalg.is_positive_definite(outputs[key]).reshape(*bad.shape, -1).all(-1)
+            bad = bad | ~equations.is_positive_definite(outputs[key]).reshape(*bad.shape, -1).all(-1)
         names = list(outputs)
         widen = lambda t: t.double() if t.is_floating_point() else t
 

@@ -14,12 +14,12 @@ from torch import Tensor, nn
 from torchrl.data import Unbounded
 
 from estimators import backends, dense, keys, native
-from estimators import linalg as la
+from estimators import equations as eq
 from estimators.base import Estimator
-from estimators.kalman import checked_initial_acceleration_std, initial_estimate, predict_entries, schema_outputs, update_entries
+from estimators.equations import SigmaPoints
+from estimators.kalman import checked_initial_acceleration_std, schema_outputs
 from estimators.measurements import MeasurementModel, PositionVelocity
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
-from estimators.updates import SigmaPoints, measurement_update
 
 # Default turn rate of the two coordinated-turn models: 0.35 rad/s (20°/s) is a car
 # turning at an urban junction (radius ~15-30 m at 5-10 m/s); gentler turns and lane
@@ -79,7 +79,7 @@ class IMM(Estimator):
         measurement: the measurement model (default
             :class:`~estimators.measurements.PositionVelocity`); a nonlinear one makes every
             mode an EKF, or a UKF with ``sigma_points``.
-        sigma_points: :class:`~estimators.updates.SigmaPoints` for unscented modes (default
+        sigma_points: :class:`~estimators.equations.SigmaPoints` for unscented modes (default
             None: linearised updates).
         initial_acceleration_std: prior acceleration std at a track's start (m/s²).
         validate: check each step's inputs.
@@ -141,28 +141,15 @@ class IMM(Estimator):
             keys.IMM_COVARIANCE: Unbounded(shape=(*b, r, 6, 6), dtype=dtype, device=device),
         }
 
-    def _mix_and_predict(self, probabilities: Tensor, states: la.Vector, covariances: la.Matrix, dt: Tensor):
-        """Mixing (interaction), then model-matched prediction; entries over ``[*B, r]``.
-
-        Returns c̄ ``[*B, r]`` and the predicted states and covariances (entries ``[*B, r]``).
-        """
-        transition = self.transition_matrix.to(probabilities.dtype)
-        predicted = probabilities @ transition  # c̄_j = Σ_i μ_i p_ij
-        tiny = torch.finfo(probabilities.dtype).tiny
-        mixing = transition * probabilities[..., :, None] / predicted.clamp_min(tiny)[..., None, :]  # μ_{i|j}
-        mixed_states, mixed_covs = combine(mixing, states, covariances, model_dim=-2)
-        per_model = [
-            predict_entries([x[..., j] for x in mixed_states], [[p[..., j] for p in row] for row in mixed_covs],
-                    model.transition_entries(dt), model.process_noise_entries(dt))
-            for j, model in enumerate(self.models)
-        ]
-
-        def over_models(entries) -> Tensor:  # r entries [*B] (or constants) -> one [*B, r]
-            return la.pack(entries, like=dt)
-
-        states = [over_models([x[d] for x, _ in per_model]) for d in range(6)]
-        covs = [[over_models([P[d][e] for _, P in per_model]) for e in range(6)] for d in range(6)]
-        return predicted, states, covs
+    def mix_and_predict(self, state: dict, dt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Mixing (interaction), then each mode's prediction with its own motion model:
+        ``c̄ [*B, r]`` and the predicted states ``[*B, r, 6]`` and covariances ``[*B, r, 6, 6]``."""
+        dtype = dt.dtype
+        c_bar, mixed_states, mixed_covs = eq.mix(state[keys.IMM_PROBABILITIES], state[keys.IMM_STATE],
+                                                 state[keys.IMM_COVARIANCE], self.transition_matrix.to(dtype))
+        transition = torch.stack([m.transition(dt) for m in self.models], -3)
+        process_noise = torch.stack([m.process_noise(dt) for m in self.models], -3)
+        return (c_bar, *eq.predict(mixed_states, mixed_covs, transition, process_noise))
 
     def fast_paths_apply(self) -> bool:
         """Whether the kernels and the dense path compute this filter's update: the default
@@ -195,85 +182,33 @@ class IMM(Estimator):
                              is_init, self.initial_acceleration_std**2, carry, wanted, native)
 
     def step(self, z, R, mask, dt, is_init, state):
-        if not self.fast_paths_apply():
-            return self.model_step(z, R, mask, dt, is_init, state)
-        r = len(self.models)
-        dtype = z.dtype
-        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
-        init_probs = self.initial_probabilities.to(dtype).expand(*z.shape[:-2], r)
-        # Every model starts from the same estimate: entries [*B, 1] broadcast over the models.
-        states = [x[..., None] for x in la.unpack_vector(init_state)]
-        covs = [[p[..., None] for p in row] for row in la.unpack(init_cov)]
-        c_bar = init_probs
-        if keys.IMM_PROBABILITIES in state:
-            safe_dt = torch.where(is_init, 1.0, dt)
-            pred_c_bar, pred_states, pred_covs = self._mix_and_predict(
-                state[keys.IMM_PROBABILITIES], la.unpack_vector(state[keys.IMM_STATE]), la.unpack(state[keys.IMM_COVARIANCE]), safe_dt)
-            starts = is_init[..., None]
-            c_bar = torch.where(starts, init_probs, pred_c_bar)
-            states, covs = la.where(starts, states, pred_states), la.where(starts, covs, pred_covs)
-        prior_state, prior_cov = combine(c_bar, states, covs)
-
-        updates = mask & ~(used & is_init[..., None])
-        log_weights = c_bar.clamp_min(torch.finfo(dtype).tiny).log()
-        residuals, innovation_covs, log_likelihoods = [], [], []
-        for point in range(z.shape[-2]):
-            valid = updates[..., point]
-            z_point = [e[..., None] for e in la.unpack_vector(z[..., point, :])]
-            R_point = [[e[..., None] for e in row] for row in la.unpack(R[..., point, :, :])]
-            out = update_entries(states, covs, z_point, R_point, valid[..., None])
-            # The mixture's predictive moments for this point, for NIS and its likelihood.
-            predicted_z, innovation_cov = combine(log_weights.exp(), states[:4], out["innovation_covariance"])
-            residuals.append(torch.stack([torch.where(valid, zp[..., 0] - pz, 0.0) for zp, pz in zip(z_point, predicted_z)], -1))
-            innovation_covs.append(la.pack(innovation_cov, like=dt))
-            joint = log_weights + out["log_likelihood"]
-            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
-            log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
-            states, covs = out["state"], out["covariance"]
-        probabilities = log_weights.exp()
-        posterior_state, posterior_cov = combine(probabilities, states, covs)
-        return {
-            **schema_outputs(la.pack(prior_state, like=dt), la.pack(prior_cov, like=dt), la.pack(posterior_state, like=dt),
-                             la.pack(posterior_cov, like=dt), residuals, innovation_covs, log_likelihoods, updates),
-            keys.IMM_PRIOR_PROBABILITIES: c_bar,
-            keys.IMM_PROBABILITIES: probabilities,
-            keys.IMM_STATE: la.pack(states, like=probabilities),
-            keys.IMM_COVARIANCE: la.pack(covs, like=probabilities),
-        }
-
-
-    def model_step(self, z, R, mask, dt, is_init, state):
-        """The step for any measurement model, on dense ``[*B, r, ...]`` tensors: every mode an
-        EKF update (:mod:`estimators.updates`), or a UKF one with :attr:`sigma_points`; the
-        mixture's predicted measurement and innovation covariance moment matched, angles wrapped."""
+        """One step for any measurement model on ``[*B, r, ...]`` tensors: every mode an EKF
+        update (:func:`~estimators.equations.kalman_update`), or a UKF one with
+        :attr:`sigma_points`; the mixture's predicted measurement and innovation covariance
+        moment matched, angles wrapped."""
         r, dtype, batch = len(self.models), z.dtype, z.shape[:-2]
         measurement = self.measurement
         context = {k: state[k] for k in measurement.context_keys}
-        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2, measurement, context)
+        init_state, init_cov, used = eq.initial_estimate(z, R, mask, self.initial_acceleration_std**2, measurement, context)
         c_bar = self.initial_probabilities.to(dtype).expand(*batch, r)
         states, covs = init_state.unsqueeze(-2).expand(*batch, r, 6), init_cov.unsqueeze(-3).expand(*batch, r, 6, 6)
         if keys.IMM_PROBABILITIES in state:
-            safe_dt = torch.where(is_init, 1.0, dt)
-            transition = torch.stack([m.transition(safe_dt) for m in self.models], -3)
-            process_noise = torch.stack([m.process_noise(safe_dt) for m in self.models], -3)
-            pred_c_bar, mixed_states, mixed_covs = dense.mix(state[keys.IMM_PROBABILITIES], state[keys.IMM_STATE],
-                                                             state[keys.IMM_COVARIANCE], self.transition_matrix.to(dtype))
-            pred_states, pred_covs = dense.predict(mixed_states, mixed_covs, transition, process_noise)
+            pred_c_bar, pred_states, pred_covs = self.mix_and_predict(state, torch.where(is_init, 1.0, dt))
             starts = is_init[..., None]
             c_bar = torch.where(starts, c_bar, pred_c_bar)
             states = torch.where(starts[..., None], states, pred_states)
             covs = torch.where(starts[..., None, None], covs, pred_covs)
-        prior_state, prior_cov = dense.combine(c_bar, states, covs)
+        prior_state, prior_cov = eq.combine(c_bar, states, covs)
         updates = mask & ~(used & is_init[..., None])
         log_weights = c_bar.clamp_min(torch.finfo(dtype).tiny).log()
         over_modes = lambda t: t.unsqueeze(-2).expand(*t.shape[:-1], r, t.shape[-1])  # noqa: E731
         residuals, innovation_covs, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
             valid = updates[..., point]
-            out = measurement_update(states, covs, over_modes(z[..., point, :]),
-                                     R[..., point, None, :, :].expand(*batch, r, *R.shape[-2:]),
-                                     valid[..., None].expand(*batch, r), measurement,
-                                     {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
+            out = eq.measurement_update(states, covs, over_modes(z[..., point, :]),
+                                        R[..., point, None, :, :].expand(*batch, r, *R.shape[-2:]),
+                                        valid[..., None].expand(*batch, r), measurement,
+                                        {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
             weights, predicted = log_weights.exp(), out["predicted"]
             # The mixture's predicted measurement, angles taken relative to mode 0's.
             mixture = predicted[..., 0, :] + (weights[..., None] * measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
@@ -281,12 +216,11 @@ class IMM(Estimator):
             outer = out["innovation_covariance"] + spread.unsqueeze(-1) * spread.unsqueeze(-2)
             innovation_covs.append((weights[..., None, None] * outer).sum(-3))
             residuals.append(torch.where(valid[..., None], measurement.residual(z[..., point, :], mixture), 0.0))
-            joint = log_weights + out["log_likelihood"]
-            log_likelihoods.append(torch.where(valid, torch.logsumexp(joint, -1), 0.0))
-            log_weights = torch.where(valid[..., None], torch.log_softmax(joint, -1), log_weights)
+            log_weights, log_likelihood = eq.mode_probabilities(log_weights, out["log_likelihood"], valid)
+            log_likelihoods.append(log_likelihood)
             states, covs = out["state"], out["covariance"]
         probabilities = log_weights.exp()
-        posterior_state, posterior_cov = dense.combine(probabilities, states, covs)
+        posterior_state, posterior_cov = eq.combine(probabilities, states, covs)
         return {
             **schema_outputs(prior_state, prior_cov, posterior_state, posterior_cov, residuals, innovation_covs,
                              log_likelihoods, updates),
@@ -297,30 +231,5 @@ class IMM(Estimator):
         }
 
 
-def combine(weights: Tensor, means: la.Vector, covariances: la.Matrix, model_dim: int = -1):
-    """Moment-match a Gaussian mixture over the model axis of the entries.
-
-    With ``model_dim=-1``: ``weights [*B, r]`` give ``Σ_j w_j x_j`` and
-    ``Σ_j w_j (P_j + (x_j-x)(x_j-x)ᵀ)`` (entries ``[*B]``). With ``model_dim=-2`` the
-    weights are the IMM's mixing probabilities ``[*B, r_i, r_j]`` and the result keeps the
-    target axis j (entries ``[*B, r_j]``).
-    """
-    if model_dim == -1:
-        mean = [(weights * m).sum(-1) for m in means]
-        spread = [m - mu[..., None] for m, mu in zip(means, mean)]
-        reduce = lambda t: (weights * t).sum(-1)
-    else:
-        mean = [(weights * m[..., :, None]).sum(-2) for m in means]
-        spread = [m[..., :, None] - mu[..., None, :] for m, mu in zip(means, mean)]
-        reduce = lambda t: (weights * t).sum(-2)
-    n = len(means)
-    cov: la.Matrix = [[0.0] * n for _ in range(n)]
-    for d in range(n):
-        for e in range(d, n):
-            p = covariances[d][e] if model_dim == -1 else covariances[d][e][..., :, None]
-            cov[d][e] = cov[e][d] = reduce(p + spread[d] * spread[e])
-    return mean, cov
-
-
 # The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
-backends.register(IMM, ("step", "_mix_and_predict"))
+backends.register(IMM, ("step", "mix_and_predict"))

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from estimators import keys
-from estimators.linalg import symmetrise
+from estimators.equations import symmetrise
 
 N_OBS = keys.MEASUREMENT_DIM
 N_STATE = keys.STATE_DIM

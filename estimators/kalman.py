@@ -1,90 +1,22 @@
-"""The Kalman filter: functional predict/update on batched entries, and the schema module.
+"""The Kalman filter (an EKF with a nonlinear measurement model) and its unscented variant.
 
-The hot path works on :mod:`estimators.linalg` entries (a 6x6 matrix is 36 tensors of
-shape ``[*B]``), so ``H = [I₄ 0]`` being a selection, the zeros of ``F`` and ``Q`` and the
-symmetry of every covariance cost nothing, and each operation is elementwise over the
-tracks. Every function is batched over any leading dims and differentiable.
+The step reads top to bottom in :meth:`KalmanFilter.step`: a track starts or is predicted,
+then each of the step's points updates it in turn; the equations are those of
+:mod:`estimators.equations`. Every function is batched over any leading dims and
+differentiable.
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
-from estimators import backends, dense, keys, native, scan
-from estimators import linalg as la
+from estimators import backends, dense, keys, native
+from estimators import equations as eq
 from estimators.base import Estimator
-from estimators.initial import initial_estimate  # shared with dense.py and scan.py; importable from here
+from estimators.equations import SigmaPoints, initial_estimate  # noqa: F401  (importable from here)
 from estimators.measurements import MeasurementModel, PositionVelocity
 from estimators.motion import ConstantAcceleration, MotionModel
-from estimators.updates import SigmaPoints, measurement_update
-
-N_OBS = keys.MEASUREMENT_DIM
-LOG_2PI = math.log(2 * math.pi)
-
-
-def predict_entries(state: la.Vector, covariance: la.Matrix, transition: la.Matrix, process_noise: la.Matrix):
-    """``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q`` on entries (exactly symmetric)."""
-    return la.matvec(transition, state), la.madd(la.sandwich(transition, covariance), process_noise)
-
-
-def update_entries(state: la.Vector, covariance: la.Matrix, z: la.Vector, R: la.Matrix, valid: Tensor) -> dict:
-    """One measurement update with one 4-D point per track, where ``valid``; on entries.
-
-    Args:
-        state: 6 entries; covariance: 6x6 entries (symmetric).
-        z: 4 entries; R: 4x4 entries, symmetric positive definite where valid.
-        valid: ``[*B]`` bool; elsewhere state and covariance pass through unchanged.
-
-    Returns:
-        dict with ``state``, ``covariance`` (Joseph form ``(I-KH)P(I-KH)ᵀ + KRKᵀ``),
-        ``residual`` ν, ``innovation_covariance`` S (entries) and ``log_likelihood``
-        log N(ν; 0, S) as a tensor (0 where not valid).
-    """
-    # Padding may hold any R: make it the identity so the Cholesky (and its gradient) stays finite.
-    R = [[torch.where(valid, R[i][j], float(i == j)) for j in range(N_OBS)] for i in range(N_OBS)]
-    innovation_covariance = [[la.add(covariance[i][j], R[i][j]) for j in range(N_OBS)] for i in range(N_OBS)]
-    cholesky = la.cholesky(innovation_covariance)
-    # K = P Hᵀ S⁻¹: row i of K solves S k = (P Hᵀ)ᵢ, since S is symmetric.
-    gain = [la.cholesky_solve(cholesky, covariance[i][:N_OBS]) for i in range(len(state))]
-    residual = [la.sub(z[i], state[i]) for i in range(N_OBS)]
-    new_state = [la.add(x, la.dot(k, residual)) for x, k in zip(state, gain)]
-    n = len(state)
-    identity_minus_kh = [[la.sub(float(i == j), gain[i][j]) if j < N_OBS else float(i == j) for j in range(n)] for i in range(n)]
-    new_covariance = la.madd(la.sandwich(identity_minus_kh, covariance), la.sandwich(gain, R))
-    whitened = la.solve_lower(cholesky, residual)
-    log_det = 2 * sum(torch.log(cholesky[i][i]) for i in range(N_OBS))
-    log_likelihood = -0.5 * (sum(w * w for w in whitened) + log_det + N_OBS * LOG_2PI)
-    zero = torch.zeros_like(log_likelihood)
-    return {
-        "state": la.where(valid, new_state, state),
-        "covariance": la.where(valid, new_covariance, covariance),
-        "residual": [torch.where(valid, r, zero) for r in residual],
-        "innovation_covariance": innovation_covariance,
-        "log_likelihood": torch.where(valid, log_likelihood, zero),
-    }
-
-
-def predict(state: Tensor, covariance: Tensor, transition: Tensor, process_noise: Tensor) -> tuple[Tensor, Tensor]:
-    """Dense :func:`predict_entries`: ``[*B, 6]``, ``[*B, 6, 6]`` in and out."""
-    x, P = predict_entries(la.unpack_vector(state), la.unpack(covariance), la.unpack(transition), la.unpack(process_noise))
-    return la.pack(x, like=state[..., 0]), la.pack(P, like=state[..., 0])
-
-
-def update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tensor) -> dict[str, Tensor]:
-    """Dense :func:`update_entries`: ``state [*B, 6]``, ``covariance [*B, 6, 6]``, ``z [*B, 4]``,
-    ``R [*B, 4, 4]``, ``valid [*B]``; returns tensors of the same layout."""
-    out = update_entries(la.unpack_vector(state), la.unpack(covariance), la.unpack_vector(z), la.unpack(R), valid)
-    like = state[..., 0]
-    return {
-        "state": la.pack(out["state"], like),
-        "covariance": la.pack(out["covariance"], like),
-        "residual": la.pack(out["residual"], like),
-        "innovation_covariance": la.pack(out["innovation_covariance"], like),
-        "log_likelihood": out["log_likelihood"],
-    }
 
 
 def schema_outputs(prior_state, prior_cov, posterior_state, posterior_cov, residuals, innovation_covs,
@@ -170,16 +102,14 @@ class KalmanFilter(Estimator):
         measurement model, linear update."""
         return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
 
-    def initial_entries(self, z, R, mask, state) -> tuple[la.Vector, la.Matrix, Tensor]:
-        """A track's start (entries) and the point it consumed; see :func:`initial_estimate`."""
-        init_state, init_cov, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2)
-        return la.unpack_vector(init_state), la.unpack(init_cov), used
+    def initial_moments(self, z, R, mask, state: dict, context: dict) -> tuple[Tensor, Tensor, Tensor]:
+        """A track's start and the point it consumed (:func:`~estimators.equations.initial_estimate`)."""
+        return initial_estimate(z, R, mask, self.initial_acceleration_std**2, self.measurement, context)
 
-    def predict_entries(self, state: dict, dt: Tensor) -> tuple[la.Vector, la.Matrix]:
+    def predicted_moments(self, state: dict, dt: Tensor) -> tuple[Tensor, Tensor]:
         """The prior from the previous posterior with the motion model's ``F(dt)``, ``Q(dt)``."""
-        return predict_entries(
-            la.unpack_vector(state[keys.POSTERIOR_STATE]), la.unpack(state[keys.POSTERIOR_COVARIANCE]),
-            self.motion.transition_entries(dt), self.motion.process_noise_entries(dt))
+        return eq.predict(state[keys.POSTERIOR_STATE], state[keys.POSTERIOR_COVARIANCE], self.motion.transition(dt),
+                          self.motion.process_noise(dt))
 
     def _serves(self, tensors) -> bool:
         return backends.native_serves(self, tensors, [self.motion, self.measurement], [self.motion.log_noise_std])
@@ -198,47 +128,24 @@ class KalmanFilter(Estimator):
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
         if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
             return None
-        if self.native and backends.kernel_accepts([z, R, dt, *carry.values()]):  # the IMM's recursion operator, one mode
-            return dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)
-        return scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted)
+        native = self.native and backends.kernel_accepts([z, R, dt, *carry.values()])  # the recursion's operator
+        return dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted,
+                            native=native)
 
     def step(self, z, R, mask, dt, is_init, state):
-        if not self.fast_paths_apply():
-            return self.model_step(z, R, mask, dt, is_init, state)
-        x, P, used = self.initial_entries(z, R, mask, state)
+        context = {k: state[k] for k in self.measurement.context_keys}
+        x, P, used = self.initial_moments(z, R, mask, state, context)
         if keys.POSTERIOR_STATE in state:
             safe_dt = torch.where(is_init, 1.0, dt)  # a new track's dt is meaningless
-            pred_x, pred_P = self.predict_entries(state, safe_dt)
-            x, P = la.where(is_init, x, pred_x), la.where(is_init, P, pred_P)
-        prior_state, prior_cov = la.pack(x, like=dt), la.pack(P, like=dt)
-        updates = mask & ~(used & is_init[..., None])
-        residuals, covariances, log_likelihoods = [], [], []
-        for point in range(z.shape[-2]):
-            out = update_entries(x, P, la.unpack_vector(z[..., point, :]), la.unpack(R[..., point, :, :]), updates[..., point])
-            x, P = out["state"], out["covariance"]
-            residuals.append(la.pack(out["residual"], like=dt))
-            covariances.append(la.pack(out["innovation_covariance"], like=dt))
-            log_likelihoods.append(out["log_likelihood"])
-        return schema_outputs(prior_state, prior_cov, la.pack(x, like=dt), la.pack(P, like=dt),
-                              residuals, covariances, log_likelihoods, updates)
-
-    def model_step(self, z, R, mask, dt, is_init, state):
-        """The step for any measurement model on dense tensors (:mod:`estimators.updates`):
-        the EKF, or the UKF with :attr:`sigma_points`."""
-        context = {k: state[k] for k in self.measurement.context_keys}
-        x, P, used = initial_estimate(z, R, mask, self.initial_acceleration_std**2, self.measurement, context)
-        if keys.POSTERIOR_STATE in state:
-            safe_dt = torch.where(is_init, 1.0, dt)
-            pred_x, pred_P = self.predict_entries(state, safe_dt)
+            predicted_x, predicted_P = self.predicted_moments(state, safe_dt)
             starts = is_init[..., None]
-            x = torch.where(starts, x, la.pack(pred_x, like=dt))
-            P = torch.where(starts[..., None], P, la.pack(pred_P, like=dt))
+            x, P = torch.where(starts, x, predicted_x), torch.where(starts[..., None], P, predicted_P)
         prior_state, prior_cov = x, P
         updates = mask & ~(used & is_init[..., None])
         residuals, covariances, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
-            out = measurement_update(x, P, z[..., point, :], R[..., point, :, :], updates[..., point], self.measurement,
-                                     {k: v[..., point, :] for k, v in context.items()}, self.sigma_points)
+            out = eq.measurement_update(x, P, z[..., point, :], R[..., point, :, :], updates[..., point], self.measurement,
+                                        {k: v[..., point, :] for k, v in context.items()}, self.sigma_points)
             x, P = out["state"], out["covariance"]
             residuals.append(out["residual"])
             covariances.append(out["innovation_covariance"])
@@ -251,7 +158,7 @@ class UnscentedKalmanFilter(KalmanFilter):
 
     The motion models are linear, so the prediction is the Kalman filter's (the unscented
     transform of a linear map is exact); each sequential update draws
-    :class:`~estimators.updates.SigmaPoints` from its own prior. Same schema and arguments
+    :class:`~estimators.equations.SigmaPoints` from its own prior. Same schema and arguments
     as :class:`KalmanFilter`, plus the sigma points' parameters.
 
     Args:
@@ -289,4 +196,4 @@ class UnscentedKalmanFilter(KalmanFilter):
 
 
 # The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
-backends.register(KalmanFilter, ("step", "initial_entries", "predict_entries"))
+backends.register(KalmanFilter, ("step", "initial_moments", "predicted_moments"))

@@ -41,12 +41,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 
 from estimators import backends, keys, native_kalmannet
-from estimators import linalg as la
+from estimators.equations import select
 from estimators.base import Estimator
 from estimators.implied_covariance import (
     UNKNOWN, assemble_covariance, implied_covariance, known_entries, log_likelihood_from_cholesky,
 )
-from estimators.kalman import initial_estimate
+from estimators.equations import initial_estimate
 from estimators.motion import ConstantAcceleration, MotionModel
 
 # The outputs that need the covariances the gains imply (run_sequence's ``covariances``).
@@ -517,7 +517,7 @@ class KalmanNet(Estimator):
             last = torch.where(updates, index, -1).amax(-1).clamp_min(0)
 
             def pick(value, which):  # value [*L, P, ...] at the update ``which`` [*L]
-                return la.select(value, which)
+                return select(value, which)
 
         # Select on the 4x4 and 2x4 blocks, then assemble once. A restart's state is its
         # first point: its observed block is that point's R, its error independent of the

@@ -32,7 +32,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from estimators import keys
-from estimators.linalg import fused_measurement
+from estimators.equations import fused_measurement
 
 QUANTITIES = {"position": keys.POSITION, "velocity": keys.VELOCITY, "acceleration": keys.ACCELERATION}
 PV = slice(0, 4)  # position+velocity block

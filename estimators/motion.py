@@ -28,28 +28,29 @@ import math
 import torch
 from torch import Tensor, nn
 
-from estimators import backends, linalg
+from estimators import backends
 
 
-def _per_axis(block: list) -> list:
-    """Place a per-axis 3x3 block over (pos, vel, acc) into the 6x6 state, once per axis.
+def _per_axis(block: Tensor) -> Tensor:
+    """A per-axis block ``[*B, 3, 3]`` over (pos, vel, acc) placed into the 6x6 state once per axis.
 
     The state interleaves the axes (x, y, vx, vy, ax, ay): entry (i, j) of the block lands at
     (2i + a, 2j + a) for axis a; the axes do not couple (a Kronecker product with I₂).
     """
-    full = [[0.0] * 6 for _ in range(6)]
-    for i in range(3):
-        for j in range(3):
-            for axis in (0, 1):
-                full[2 * i + axis][2 * j + axis] = block[i][j]
-    return full
+    eye = torch.eye(2, dtype=block.dtype, device=block.device)
+    return (block[..., :, None, :, None] * eye[:, None, :]).flatten(-4, -3).flatten(-2)
 
 
-def _discrete_noise(dt: Tensor, variance: Tensor) -> list:
-    """``variance · Gamma Gammaᵀ ⊗ I₂`` with ``Gamma = [dt²/2, dt, 1]`` (entries)."""
-    gamma = [0.5 * dt * dt, dt, 1.0]
-    block = [[linalg.mul(variance, linalg.mul(gi, gj)) for gj in gamma] for gi in gamma]
-    return _per_axis(block)
+def _entries(rows: list, like: Tensor) -> Tensor:
+    """A matrix ``[*B, n, m]`` from rows of ``[*B]`` tensors and numbers (broadcast to ``like``)."""
+    return torch.stack([torch.stack([torch.as_tensor(e, dtype=like.dtype, device=like.device).expand(like.shape)
+                                     for e in row], -1) for row in rows], -2)
+
+
+def _discrete_noise(dt: Tensor) -> Tensor:
+    """``Gamma Gammaᵀ ⊗ I₂`` with ``Gamma = [dt²/2, dt, 1]``: the shape of the discrete noise."""
+    gamma = torch.stack([0.5 * dt * dt, dt, torch.ones_like(dt)], -1)
+    return _per_axis(gamma.unsqueeze(-1) * gamma.unsqueeze(-2))
 
 
 class MotionModel(nn.Module):
@@ -72,25 +73,13 @@ class MotionModel(nn.Module):
     def noise_std(self) -> Tensor:
         return self.log_noise_std.exp()
 
-    def transition_entries(self, dt: Tensor) -> list:
-        """``F(dt)`` as a 6x6 nested list of ``[*B]`` tensors and exact constants
-        (see :mod:`estimators.linalg`); the one definition of each model's ``F``."""
+    def transition(self, dt: Tensor) -> Tensor:
+        """``F(dt)``: ``[*B] -> [*B, 6, 6]``; the one definition of each model's ``F``."""
         raise NotImplementedError
 
-    def process_noise_entries(self, dt: Tensor) -> list:
-        """``Q(dt)`` as entries; the noise std is cast to ``dt``'s dtype."""
-        return _discrete_noise(dt, self.noise_std.to(dt.dtype) ** 2)
-
-    def transition(self, dt: Tensor) -> Tensor:
-        """``F(dt)``: ``[*B] -> [*B, 6, 6]``."""
-        return linalg.pack(self.transition_entries(dt), like=dt)
-
     def process_noise(self, dt: Tensor) -> Tensor:
-        """``Q(dt)``: ``[*B] -> [*B, 6, 6]``."""
-        if type(self).process_noise_entries is MotionModel.process_noise_entries:
-            # std² times the noise's shape: one differentiable product where the entries are nine
-            return self.noise_std.to(dt.dtype) ** 2 * linalg.pack(_discrete_noise(dt, 1.0), like=dt)
-        return linalg.pack(self.process_noise_entries(dt), like=dt)
+        """``Q(dt) = std² Gamma Gammaᵀ ⊗ I₂``: ``[*B] -> [*B, 6, 6]``; the std cast to ``dt``'s dtype."""
+        return self.noise_std.to(dt.dtype) ** 2 * _discrete_noise(dt)
 
     def forward(self, dt: Tensor) -> tuple[Tensor, Tensor]:
         return self.transition(dt), self.process_noise(dt)
@@ -112,8 +101,8 @@ class ConstantVelocity(MotionModel):
         (0.5, 0.0)
     """
 
-    def transition_entries(self, dt: Tensor) -> list:
-        return _per_axis([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    def transition(self, dt: Tensor) -> Tensor:
+        return _per_axis(_entries([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], dt))
 
 
 class ConstantAcceleration(MotionModel):
@@ -128,8 +117,8 @@ class ConstantAcceleration(MotionModel):
         (2.0, 2.0)
     """
 
-    def transition_entries(self, dt: Tensor) -> list:
-        return _per_axis([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    def transition(self, dt: Tensor) -> Tensor:
+        return _per_axis(_entries([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]], dt))
 
 
 class ConstantTurn(MotionModel):
@@ -159,7 +148,7 @@ class ConstantTurn(MotionModel):
             raise ValueError(f"turn_rate must be finite, got {turn_rate}")
         self.turn_rate = float(turn_rate)
 
-    def transition_entries(self, dt: Tensor) -> list:
+    def transition(self, dt: Tensor) -> Tensor:
         w = self.turn_rate
         angle = w * dt
         sin, cos = torch.sin(angle), torch.cos(angle)
@@ -168,14 +157,14 @@ class ConstantTurn(MotionModel):
         sin_over_w = dt * torch.sinc(angle / math.pi)
         one_minus_cos_over_w = dt * torch.sin(0.5 * angle) * torch.sinc(angle / (2 * math.pi))
         # State order (x, y, vx, vy, ax, ay).
-        return [
+        return _entries([
             [1.0, 0.0, sin_over_w, -one_minus_cos_over_w, 0.0, 0.0],
             [0.0, 1.0, one_minus_cos_over_w, sin_over_w, 0.0, 0.0],
             [0.0, 0.0, cos, -sin, 0.0, 0.0],
             [0.0, 0.0, sin, cos, 0.0, 0.0],
             [0.0, 0.0, -w * sin, -w * cos, 0.0, 0.0],  # ax' = -ω vy'
             [0.0, 0.0, w * cos, -w * sin, 0.0, 0.0],  # ay' = +ω vx'
-        ]
+        ], dt)
 
     def extra_repr(self) -> str:
         return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()
@@ -183,4 +172,4 @@ class ConstantTurn(MotionModel):
 
 # The step kernel (estimators/kernels/filters.cpp) knows these three models by their kind.
 for _model in (ConstantVelocity, ConstantAcceleration, ConstantTurn):
-    backends.register(_model, ("transition_entries", "process_noise_entries", "transition", "process_noise", "noise_std"))
+    backends.register(_model, ("transition", "process_noise", "noise_std"))

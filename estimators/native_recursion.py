@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from estimators.linalg import Unfactorable
+from estimators.equations import Unfactorable
 
 # The operator's outputs, in order, as estimators.dense names the recursion's stacked values.
 OUTPUTS = ("c_bar", "prior_states", "prior_covs", "probs", "states", "covs")

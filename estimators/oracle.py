@@ -14,7 +14,8 @@ import torch
 from torch import Tensor
 from torchrl.data import Unbounded
 
-from estimators import keys, scan
+from estimators import dense, keys
+from estimators import equations as eq
 from estimators.kalman import KalmanFilter
 from estimators.motion import ConstantVelocity
 
@@ -61,25 +62,22 @@ class OracleFilter(KalmanFilter):
     def state_spec(self, batch_shape, dtype, device):
         return {ORACLE_ACCELERATION: Unbounded(shape=(*batch_shape, 2), dtype=dtype, device=device)}
 
-    def initial_entries(self, z, R, mask, state):
-        x, P, used = super().initial_entries(z, R, mask, state)
-        acceleration = self._true_acceleration(state)
-        return [*x[:4], acceleration[..., 0], acceleration[..., 1]], P, used
+    def initial_moments(self, z, R, mask, state, context):
+        x, P, used = super().initial_moments(z, R, mask, state, context)
+        return torch.cat([x[..., :4], self._true_acceleration(state)], -1), P, used
 
-    def predict_entries(self, state: dict, dt: Tensor):
-        x, P = super().predict_entries(state, dt)
+    def predicted_moments(self, state: dict, dt: Tensor):
         now = self._true_acceleration(state)
         mean = 0.5 * (state[ORACLE_ACCELERATION] + now)
-        for axis in (0, 1):
-            x[axis] = x[axis] + 0.5 * dt * dt * mean[..., axis]
-            x[2 + axis] = x[2 + axis] + dt * mean[..., axis]
-            x[4 + axis] = now[..., axis]
-        return x, P
+        step = dt[..., None]
+        control = torch.cat([0.5 * step * step * mean, step * mean, now], -1)  # (x, y, vx, vy, ax, ay)
+        return eq.predict(state[keys.POSTERIOR_STATE], state[keys.POSTERIOR_COVARIANCE], self.motion.transition(dt),
+                          self.motion.process_noise(dt), control)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
-        """The whole sequence as the Kalman filter's parallel scan, the true acceleration a known
+        """The whole sequence on the Kalman filter's recursion (:func:`~estimators.dense.run_kf`), the true acceleration a known
         input: ``F x + c`` with ``c`` the trapezoid's position and velocity increments and the
-        acceleration itself (CV's ``F`` zeroes it), the same prediction as :meth:`predict_entries`."""
+        acceleration itself (CV's ``F`` zeroes it), the same prediction as :meth:`predicted_moments`."""
         if type(self) is not OracleFilter or self.compile:
             return None
         now = self._true_acceleration(extras)  # [N, T, 2]
@@ -87,7 +85,8 @@ class OracleFilter(KalmanFilter):
         mean = 0.5 * (torch.cat([before, now[:, :-1]], 1) + now)
         step = dt[..., None]
         control = torch.stack([0.5 * step * step * mean, step * mean, now], -2).flatten(-2)  # (x, y, vx, vy, ax, ay)
-        out = scan.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted, control, now)
+        out = dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted,
+                           control=control, start_acceleration=now)
         out[ORACLE_ACCELERATION] = now
         return out
 

@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDictBase
 
 from estimators import keys
-from estimators.linalg import fused_measurement
+from estimators.equations import fused_measurement
 
 POSITION_DOF = 2
 

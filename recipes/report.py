@@ -22,7 +22,7 @@ import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
 from estimators import keys  # noqa: E402
-from estimators.linalg import fused_measurement  # noqa: E402
+from estimators.equations import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
 from recipes.paper import (NOT_RESOLVED, conclusions_table, headline_conclusions, markdown_table,  # noqa: E402
                            paper_comparison, per_seed, with_range)

@@ -1,6 +1,6 @@
-"""The fast differentiable paths equal the reference step on every output and gradient: on the
-CPU the recursion operator (:mod:`estimators.native_recursion`, the KF as one mode), elsewhere
-(and with ``native=False``) the IMM's torch recursion and the Kalman filter's parallel scan."""
+"""The whole-sequence forms equal the reference step on every output and gradient: on the CPU
+the recursion operator (:mod:`estimators.native_recursion`, the KF as one mode), elsewhere (and
+with ``native=False``) the torch recursion of :mod:`estimators.dense` (the KF as one mode too)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, dense, keys,
-                        rollout, scan)
-from estimators.linalg import Unfactorable
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, OracleFilter, dense, keys, rollout
 from estimators.testing import assert_as_accurate_as, random_sequence
 
 
@@ -27,7 +25,7 @@ def _kf(native: bool = True) -> KalmanFilter:
 
 
 # Each fast path: the operator (where built) and the torch ones (CUDA, no compiler, native=False).
-FAST_PATHS = [pytest.param(_kf, id="KF-operator"), pytest.param(lambda: _kf(native=False), id="KF-scan"),
+FAST_PATHS = [pytest.param(_kf, id="KF-operator"), pytest.param(lambda: _kf(native=False), id="KF-torch"),
               pytest.param(_imm, id="IMM-operator"), pytest.param(lambda: _imm(native=False), id="IMM-torch")]
 
 
@@ -64,7 +62,7 @@ def test_dense_path_equals_the_reference_step(make):
 @pytest.mark.parametrize("steps", [1, 2, 3, 8, 13])
 def test_fast_path_with_only_the_posterior_state_wanted(make, steps):
     # What a state loss asks for: the IMM fuses each step's points, the KF skips the priors and
-    # innovations; every sequence length through the scan's odd-even recursion.
+    # innovations; sequences of one step and longer.
     seq = random_sequence(batch=5, steps=steps, n_points=4, dtype=torch.float64, seed=steps)
     if steps > 2:
         is_init = seq[keys.IS_INIT].clone()
@@ -83,8 +81,8 @@ def test_fast_path_with_only_the_posterior_state_wanted(make, steps):
         torch.testing.assert_close(fast_grad, reference_grad, rtol=1e-8, atol=1e-10)
 
 
-def test_scan_equals_the_sequential_filter_in_float32():
-    # Training runs in float32: the scan's reassociated products stay close to the recursion.
+def test_kf_recursion_equals_the_sequential_filter_in_float32():
+    # Training runs in float32: the fused points and the cheaper update stay as accurate as the step.
     seq = random_sequence(batch=16, steps=100, n_points=4, dtype=torch.float32, seed=21)
     fast, reference = _kf(native=False).float(), _reference(_kf().float())
     outputs = [rollout(model, seq) for model in (fast, reference)]
@@ -98,8 +96,8 @@ def _oracle() -> OracleFilter:
 
 
 @torch.no_grad()
-def test_oracle_sequence_on_the_scan_equals_its_steps():
-    # The true acceleration as a known input of the scan; no kernel serves the oracle.
+def test_oracle_sequence_on_the_recursion_equals_its_steps():
+    # The true acceleration as a known input of the torch recursion; no kernel serves the oracle.
     seq = random_sequence(batch=5, steps=12, n_points=3, dtype=torch.float64, seed=4)
     is_init = seq[keys.IS_INIT].clone()
     is_init[2, 6] = True
@@ -110,7 +108,7 @@ def test_oracle_sequence_on_the_scan_equals_its_steps():
         torch.testing.assert_close(outputs[key], whole[key], rtol=1e-10, atol=1e-10, msg=str(key))
 
 
-def test_scan_gradcheck_wrt_noise():
+def test_kf_recursion_gradcheck_wrt_noise():
     seq = random_sequence(batch=2, steps=7, n_points=2, dtype=torch.float64, seed=8)
     kf = _kf()
     inputs = [seq[k] for k in (keys.MEASUREMENT_Z, keys.MEASUREMENT_R, keys.MEASUREMENT_MASK, keys.DT)]
@@ -119,7 +117,7 @@ def test_scan_gradcheck_wrt_noise():
         model = ConstantAcceleration(noise_std=1.0)
         del model.log_noise_std
         model.log_noise_std = log_std
-        return _loss(scan.run_kf(model, *inputs, seq[keys.IS_INIT][..., 0], kf.initial_acceleration_std**2))
+        return _loss(dense.run_kf(model, *inputs, seq[keys.IS_INIT][..., 0], kf.initial_acceleration_std**2))
 
     assert torch.autograd.gradcheck(loss_of, (torch.tensor(-0.2, dtype=torch.float64, requires_grad=True),))
 
@@ -154,44 +152,25 @@ def test_dense_imm_gradcheck_wrt_noise_and_transition_logits():
     assert torch.autograd.gradcheck(loss_of, (log_std, logits))
 
 
-def test_training_takes_the_dense_path_and_an_unfactorable_batch_falls_back(monkeypatch):
+@pytest.mark.parametrize("make", [lambda: _kf(native=False), lambda: _imm(native=False)], ids=["KF", "IMM"])
+def test_torch_recursion_serves_with_and_without_gradients_and_an_unfactorable_batch_falls_back(monkeypatch, make):
     seq = random_sequence(batch=3, steps=6, n_points=2, dtype=torch.float64, seed=9)
     calls = []
-    real_update = dense.update
-    monkeypatch.setattr(dense, "update", lambda *a: calls.append(1) or real_update(*a))
-    rollout(_imm(native=False), seq)
+    real_update = dense.fused_update
+    monkeypatch.setattr(dense, "fused_update", lambda *a, **k: calls.append(1) or real_update(*a, **k))
+    rollout(make(), seq)
     assert calls  # gradients wanted: the torch recursion ran
     calls.clear()
     with torch.no_grad():
-        rollout(_imm(native=False), seq)
-    assert not calls  # no gradient: the step path
+        rollout(make(), seq)
+    assert calls  # no gradient and no kernel: the torch recursion too
 
-    def unfactorable(*args):
+    def unfactorable(*args, **kwargs):
         raise dense.Unfactorable("test")
 
-    monkeypatch.setattr(dense, "update", unfactorable)
-    out = rollout(_imm(native=False), seq)  # redone on the reference path
-    torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_imm()), seq)[keys.POSTERIOR_STATE])
-
-
-def test_kf_training_without_the_operator_takes_the_scan_and_a_failed_inverse_falls_back(monkeypatch):
-    seq = random_sequence(batch=3, steps=6, n_points=2, dtype=torch.float64, seed=9)
-    calls = []
-    real_scan = scan.prefix_scan
-    monkeypatch.setattr(scan, "prefix_scan", lambda items: calls.append(1) or real_scan(items))
-    rollout(_kf(native=False), seq)
-    assert calls
-    real_inverse = torch.linalg.inv_ex
-
-    def failing_inverse(matrix):  # as a singular (I + C J) reports itself
-        inverse, info = real_inverse(matrix)
-        return inverse, torch.ones_like(info)
-
-    monkeypatch.setattr(torch.linalg, "inv_ex", failing_inverse)
-    with pytest.raises(Unfactorable):
-        scan.run_kf(_kf().motion, *_kf()._flat_sequence(seq, None)[0], 4.0)
-    out = rollout(_kf(native=False), seq)  # redone on the reference path
-    torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(_kf()), seq)[keys.POSTERIOR_STATE])
+    monkeypatch.setattr(dense, "fused_update", unfactorable)
+    out = rollout(make(), seq)  # redone on the reference path
+    torch.testing.assert_close(out[keys.POSTERIOR_STATE], rollout(_reference(make()), seq)[keys.POSTERIOR_STATE])
 
 
 @torch.no_grad()
@@ -215,7 +194,7 @@ def test_inference_defers_a_non_factorable_float32_posterior_to_the_step_repair(
 
 def test_fast_paths_in_float32_with_a_nearly_singular_velocity_covariance():
     # Real clusters measure velocity by Doppler along one direction: R's velocity block has
-    # variances ~4000 and ~0.25 (cond ~1e4). Reassociated in float32 the scan missed the
+    # variances ~4000 and ~0.25 (cond ~1e4). Reassociated in float32 a parallel scan missed the
     # float64 filter by hundreds of metres there and the IMM's float32 point fusion by metres;
     # the step itself misses by ~0.3-0.9 m. Both fast paths must stay within centimetres.
     seq = random_sequence(batch=32, steps=100, n_points=4, dtype=torch.float64, seed=17)
@@ -239,20 +218,38 @@ def test_fast_paths_in_float32_with_a_nearly_singular_velocity_covariance():
         assert (fast.double() - expected).abs().max() < 0.05
 
 
+class _OverflowingIMM(IMM):
+    """An IMM whose float32 step overflows on the recorded window's second track (the one with
+    y < -300 m), as the unrolled step of an earlier version did (the dense step no longer does)."""
+
+    def step(self, z, R, mask, dt, is_init, state):
+        out = super().step(z, R, mask, dt, is_init, state)
+        if z.dtype == torch.float32:
+            scale = torch.where(z[:, 0, 1] < -300, float("inf"), 1.0)
+            for key in (keys.IMM_COVARIANCE, keys.POSTERIOR_COVARIANCE):
+                out[key] = out[key] * scale.reshape(-1, *[1] * (out[key].ndim - 1))
+        return out
+
+
 def test_a_float32_track_repaired_in_float64_leaves_the_gradients_finite():
-    # Recorded from the default corpus: the second track's float32 step goes non-finite at its
-    # second step, and the float64 repair mends the outputs. Backward used to multiply those
-    # non-finite values by the zero gradient the repair leaves there (0 * inf = NaN) and every
-    # parameter's gradient was NaN: every training batch of the reference step was skipped.
+    # Recorded from the default corpus; the second track's float32 step goes non-finite, and the
+    # float64 repair mends the outputs. Backward used to multiply those non-finite values by the
+    # zero gradient the repair leaves there (0 * inf = NaN) and every parameter's gradient was
+    # NaN: every training batch of the reference step was skipped.
     stored = torch.load(Path(__file__).parent / "data" / "imm_float32_nonfinite_window.pt")
     window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[2, 4])
+
+    def overflowing(dtype, **kwargs):
+        imm = _OverflowingIMM(models=_imm().models, learnable_transition=True, **kwargs)
+        return imm.to(dtype)
+
     with torch.no_grad():
-        unrepaired = rollout(_reference(IMM(native=False, float64_fallback=False)), window)
+        unrepaired = rollout(overflowing(torch.float32, float64_fallback=False), window)
     assert not torch.isfinite(unrepaired[keys.IMM_COVARIANCE][1]).all()  # the case is real
     for tracks in (window, window[1:]):  # with a healthy track beside it, and alone
         gradients = []
         for dtype in (torch.float32, torch.float64):
-            imm = _reference(_imm().to(dtype))
+            imm = overflowing(dtype)
             cast = tracks.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
             out = rollout(imm, cast, out_keys=[keys.POSTERIOR_STATE])
             gradients.append(torch.autograd.grad(out[keys.POSTERIOR_STATE][..., :2].square().sum(),

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from estimators import IMM, KalmanFilter, KalmanNet, export, keys, rollout
-from estimators.linalg import is_positive_definite
+from estimators.equations import is_positive_definite
 from estimators.testing import random_sequence
 
 ESTIMATORS = {"KalmanFilter": KalmanFilter, "IMM": IMM, "KalmanNet": KalmanNet}
@@ -79,10 +79,11 @@ def test_exported_program_has_no_validation_or_python_branches_on_data(exported_
 
 
 def _recorded_window() -> TensorDict:
-    """A converted window (3 points sharing a radial-only velocity) on which the IMM's float32
-    CA-model covariance turned indefinite: the float64 repair is needed (tests/estimators/test_stress.py)."""
-    stored = torch.load(Path(__file__).parent / "data" / "imm_float32_window.pt")
-    window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[1, 3])
+    """Two steps whose points' R span sixteen decades (a random sequence's R scaled by 1e-8 to
+    1e7), on which the IMM's float32 CA-model covariance is not factorable after the second
+    step: the float64 repair is needed."""
+    stored = torch.load(Path(__file__).parent / "data" / "imm_float32_unfactorable_window.pt")
+    window = TensorDict({tuple(k.split("/")) if "/" in k else k: v for k, v in stored.items()}, batch_size=[1, 2])
     return torch.cat([window, window], 0)  # two tracks
 
 

@@ -10,7 +10,8 @@ from tensordict import TensorDict
 
 from estimators import Estimator, KalmanFilter, KalmanNet, keys, rollout
 from estimators.implied_covariance import implied_covariance, normalised_innovation_squared
-from estimators.kalman import initial_estimate, update
+from estimators.equations import initial_estimate, kalman_update
+from estimators.measurements import PositionVelocity
 from estimators.kalmannet import GainNetwork
 from estimators.motion import ConstantAcceleration
 from estimators.testing import random_covariance, random_sequence
@@ -154,7 +155,7 @@ def test_optimal_gain_reproduces_kalman_filter_covariances_float64():
     prior_cov = random_covariance((64,), 6, 3.0, g, f64)
     R = random_covariance((64,), 4, 0.5, g, f64)
     state, z = torch.randn(64, 6, generator=g, dtype=f64), torch.randn(64, 4, generator=g, dtype=f64)
-    kf = update(state, prior_cov, z, R, torch.ones(64, dtype=torch.bool))
+    kf = kalman_update(state, prior_cov, z, R, torch.ones(64, dtype=torch.bool), PositionVelocity(), {})
     gain = _kf_gain(prior_cov, R)
     implied = implied_covariance(gain, R)
     tol = dict(atol=1e-10, rtol=0)
@@ -183,7 +184,8 @@ def test_optimal_gain_through_schema_path_matches_kalman_filter():
     for p in range(3):
         gain = _kf_gain(P, R[:, :, p])
         gains[:, :, p] = torch.where(updates[:, :, p, None, None], gain, torch.zeros_like(gain))
-        P = update(torch.zeros(*seq.batch_size, 6, dtype=f64), P, torch.zeros(*seq.batch_size, 4, dtype=f64), R[:, :, p], updates[:, :, p])["covariance"]
+        P = kalman_update(torch.zeros(*seq.batch_size, 6, dtype=f64), P, torch.zeros(*seq.batch_size, 4, dtype=f64), R[:, :, p],
+                          updates[:, :, p], PositionVelocity(), {})["covariance"]
     _, init_cov, _ = initial_estimate(seq[keys.MEASUREMENT_Z], R, seq[keys.MEASUREMENT_MASK], 1.0)
     residuals = kf_out[keys.INNOVATION_RESIDUAL]
     out = KalmanNet._covariance_outputs(gains, residuals, R, updates, seq[keys.IS_INIT][..., 0], init_cov)

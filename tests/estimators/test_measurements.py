@@ -21,7 +21,7 @@ from estimators import (IMM, ConstantAcceleration, KalmanFilter, Position, Posit
                         SigmaPoints, UnscentedKalmanFilter, backends, keys, rollout)
 from estimators.measurements import wrap_angle
 from estimators.testing import random_radar_sequence, random_sequence
-from estimators.updates import linearised_update, unscented_update
+from estimators.equations import kalman_update as linearised_update, unscented_update
 
 SENSOR = keys.MEASUREMENT_SENSOR_POSE
 ACC_STD = 1.0

@@ -11,7 +11,7 @@ from estimators import (
     backends, keys,
     native, native_kalmannet, rollout,
 )
-from estimators.linalg import is_positive_definite
+from estimators.equations import is_positive_definite
 from estimators.testing import assert_as_accurate_as, random_sequence
 
 ESTIMATORS = {
@@ -106,9 +106,9 @@ def test_gradients_take_the_torch_path(spy):
 @pytest.mark.parametrize("estimator", [
     KalmanFilter(native=False),
     OracleFilter(),  # a subclass overriding the step's equations
-    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"transition_entries": ConstantAcceleration.transition_entries})()),
+    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"transition": ConstantAcceleration.transition})()),
     IMM(models=[ConstantVelocity() for _ in range(9)]),  # more models than the kernel holds
-    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"process_noise_entries": lambda self, dt: MotionModel.process_noise_entries(self, dt)})()),
+    KalmanFilter(motion=type("Custom", (ConstantVelocity,), {"process_noise": lambda self, dt: MotionModel.process_noise(self, dt)})()),
 ], ids=["switched-off", "oracle-equations", "custom-transition", "nine-models", "custom-noise"])
 def test_kernel_is_not_used_where_it_does_not_apply(estimator, spy):
     with torch.no_grad():

@@ -9,8 +9,8 @@ import torch
 
 from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, native
 from estimators import native_recursion, rollout
-from estimators.linalg import Unfactorable, fused_measurement
-from estimators.kalman import initial_estimate
+from estimators.equations import Unfactorable, fused_measurement
+from estimators.equations import initial_estimate
 from estimators.testing import random_sequence
 
 pytestmark = pytest.mark.skipif(native.compiler() is None or not native.available(), reason="no C++ compiler here")
@@ -78,7 +78,9 @@ def test_operator_equals_the_torch_recursion_on_outputs_and_every_gradient(r, ca
     gradients = []
     for out in outputs:
         loss = sum((weights[k] * v).sum() for k, v in out.items())
-        gradients.append(dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values()), allow_unused=True))))
+        grads = torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
+        # Unused: the torch recursion skips a single mode's mixing and probabilities (exactly 1).
+        gradients.append({k: torch.zeros_like(v) if g is None else g for (k, v), g in zip(leaves.items(), grads)})
     for key in outputs[0]:
         torch.testing.assert_close(outputs[1][key], outputs[0][key], rtol=1e-10, atol=1e-10, msg=key)
     for key in leaves:
