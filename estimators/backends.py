@@ -1,17 +1,32 @@
-"""Which implementation runs an estimator: decided here, in one place, in three words.
+"""Which code runs: decided here, and only here, from what an estimator's class declares, the
+inputs' dtype and device, and whether gradients are wanted.
 
-* ``"eager"``: the torch reference, step by step (any device, differentiable);
-* ``"compiled"``: the same torch code under :func:`torch.compile` (``compile=True``);
-* ``"native"``: the fused kernels of :mod:`estimators.native` (``torch.ops.kalmanbench``).
+A step (``forward``; each step of a step-by-step rollout), :func:`step_path`:
 
-A kernel, and the dense differentiable path of :mod:`estimators.dense`, computes the
-equations of one class. Each such class is registered (:func:`register`, kept in
-:mod:`estimators.registry` and importable from here) with the methods that hold those
-equations. An object is served by the nearest registered class in its method resolution
-order whose equation methods it has not overridden: a subclass that adds logging or a
-property keeps the kernel, a subclass that overrides ``step`` or ``predict_entries`` (the
-oracle's known input) takes the reference, and a subclass whose override is equivalent joins
-with :func:`register`. Motion models are registered the same way (the kernels know three).
+* ``"native"``: the fused CPU kernel (``torch.ops.kalmanbench.filter_step``, ``kalmannet``);
+* ``"compiled"``: the torch step under :func:`torch.compile` (``compile=True``);
+* ``"eager"``: the torch step, the equations of :mod:`estimators.equations` (any device).
+
+A sequence (``rollout``), :func:`sequence_path`:
+
+* ``"sequence-kernel"``: the whole sequence on a kernel, no gradient (``filter_sequence``,
+  ``kalmannet``);
+* ``"training-kernel"``: KalmanNet's training kernel (gradients of its weights only);
+* ``"recursion-operator"`` / ``"recursion"``: the whole-sequence form of :mod:`estimators.dense`,
+  its recursion on the C++ operator (``imm_recursion``, with its adjoint) or in torch;
+* ``"steps"``: the steps one by one, each on its :func:`step_path`.
+
+What a class declares: ``step_kernel``, ``sequence_kernel``, ``training_kernel`` (which
+kernels exist for it; ``native_step``, ``native_sequence`` run them), ``kernel_components()``
+(the models whose equations its kernels also compute, and the tensors its step reads beyond its
+parameters; None: no kernel or whole-sequence form computes this configuration),
+``whole_sequence_class`` (the class whose equations its ``differentiable_sequence`` computes)
+and ``known_input`` (a control input the recursion operator does not take). A kernel, and the whole-sequence form, compute the equations of one class: each
+such class is registered (:func:`register`, kept in :mod:`estimators.registry`) with the
+methods that hold those equations, and an object is served by the nearest registered class in
+its method resolution order whose equation methods it has not overridden: a subclass that
+adds logging keeps the kernel, a subclass that overrides ``step`` takes the torch step, and a
+subclass whose override is equivalent joins with :func:`register`.
 
 Example:
     >>> from estimators import KalmanFilter, backends
@@ -56,34 +71,25 @@ def kernel_accepts(tensors: Sequence[Tensor]) -> bool:
     return native.available()
 
 
-def recursion_serves(transition: Tensor) -> bool:
-    """Whether the recursion operator (:mod:`estimators.native_recursion`) runs this call (``F``
-    ``[N, T, r, 6, 6]``): built, on the CPU, at most :data:`~estimators.native.MAX_MODELS`
-    models, and no gradient needed for ``F`` (the adjoint gives none: ``F`` depends on ``dt``
-    and fixed turn rates only)."""
-    return (transition.device.type == "cpu" and transition.shape[2] <= native.MAX_MODELS
-            and not (torch.is_grad_enabled() and transition.requires_grad) and native.available())
-
-
-def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (), parameters: Sequence[Tensor] = (),
-                  training: bool = False) -> bool:
+def native_serves(estimator, tensors: Sequence[Tensor], training: bool = False) -> bool:
     """Whether ``estimator``'s kernel runs this call.
 
     Args:
-        estimator: its ``native`` flag, its class (and ``components``'), by :func:`implementation`,
-            and its ``fast_paths_apply()`` where it has one (a filter configured with a
-            measurement model or an update the kernel does not compute says no there).
+        estimator: its ``native`` flag, its class by :func:`implementation`, and its
+            ``kernel_components()``: the objects whose equations the kernel also computes
+            (motion, measurement, gain network; each must have a registered implementation)
+            and the tensors the step reads beyond ``estimator.parameters()`` (a noise std
+            bound as a plain tensor still carries its gradient), or None where no kernel
+            computes this configuration (a measurement model or update it does not know).
         tensors: the call's inputs and state.
-        components: the objects whose equations the kernel also computes (motion models, the
-            gain network); each must have a registered implementation.
-        parameters: the tensors the step reads beyond ``estimator.parameters()`` (a noise
-            std bound as a plain tensor still carries its gradient).
         training: the call wants gradients of the estimator's parameters (only KalmanNet's
             training kernel gives them); otherwise nothing may need a gradient.
     """
-    if not estimator.native or implementation(estimator) is None or any(implementation(c) is None for c in components):
+    declared = estimator.kernel_components() if estimator.native else None
+    if declared is None or implementation(estimator) is None:
         return False
-    if not getattr(estimator, "fast_paths_apply", lambda: True)():
+    components, parameters = declared
+    if any(implementation(c) is None for c in components):
         return False
     if training:
         if needs_gradient(tensors):
@@ -93,8 +99,50 @@ def native_serves(estimator, tensors: Sequence[Tensor], components: Sequence = (
     return kernel_accepts(tensors)
 
 
-def choose(estimator, tensors: Sequence[Tensor], components: Sequence = ()) -> str:
-    """Which of :data:`BACKENDS` runs ``estimator``'s step on these inputs (for logs and tests)."""
-    if native_serves(estimator, tensors, components):
+def whole_sequence_serves(estimator) -> bool:
+    """Whether ``estimator``'s whole-sequence form computes its equations: it declares one
+    (``whole_sequence_class``), is that class or served by its registered equations, is not
+    compiled, and its configuration is one the form computes (``fast_paths_apply()``: the
+    default measurement model, linear updates)."""
+    form = getattr(estimator, "whole_sequence_class", None)
+    if form is None or estimator.compile or not estimator.fast_paths_apply():
+        return False
+    return type(estimator) is form or implementation(estimator) is form
+
+
+def step_path(estimator, tensors: Sequence[Tensor]) -> str:
+    """Which of :data:`BACKENDS` runs ``estimator``'s step on these inputs and state."""
+    if getattr(estimator, "step_kernel", False) and native_serves(estimator, tensors):
         return NATIVE
-    return COMPILED if getattr(estimator, "compile", False) else EAGER
+    return COMPILED if estimator.compile else EAGER
+
+
+choose = step_path  # the earlier name
+
+
+SEQUENCE_KERNEL, TRAINING_KERNEL, RECURSION_OPERATOR, RECURSION, STEPS = (
+    "sequence-kernel", "training-kernel", "recursion-operator", "recursion", "steps")
+
+
+def sequence_path(estimator, tensors: Sequence[Tensor], covariances: bool = True) -> str:
+    """Which path runs ``estimator`` over a whole sequence (``tensors``: its flat inputs and
+    carried state; ``covariances``: whether outputs that only the inference kernel gives are
+    wanted). Without gradients of the parameters: a sequence kernel, else the whole-sequence
+    form, else the steps; with them: KalmanNet's training kernel, else the whole-sequence form
+    (differentiable), else the steps."""
+    gradients = needs_gradient((), estimator.parameters())
+    sequence_kernel = getattr(estimator, "sequence_kernel", False) and not estimator.extra_in_keys
+    if not gradients and sequence_kernel and native_serves(estimator, tensors):
+        return SEQUENCE_KERNEL
+    if gradients and not covariances and getattr(estimator, "training_kernel", False) and native_serves(
+            estimator, tensors, training=True):
+        return TRAINING_KERNEL
+    if whole_sequence_serves(estimator):
+        # The operator: at most MAX_MODELS modes, no known input, and no gradient for dt (its
+        # adjoint gives none for F, which depends on dt and fixed turn rates only).
+        operator = (estimator.native and len(getattr(estimator, "models", ((),))) <= native.MAX_MODELS
+                    and not getattr(estimator, "known_input", False) and kernel_accepts(tensors)
+                    and not needs_gradient(tensors[3:4]))
+        return RECURSION_OPERATOR if operator else RECURSION
+    return STEPS
+

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data import Composite
 
-from estimators import equations, keys
+from estimators import backends, equations, keys
 from estimators.validation import check_carried_state, check_step_inputs
 
 
@@ -103,22 +103,21 @@ class Estimator(TensorDictModuleBase):
         raise NotImplementedError
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry: dict, wanted=None,
-                                extras: dict | None = None) -> dict | None:
-        """Whole-sequence outputs ``[N, T, ...]`` on a fast differentiable path (flat ``[N, T]``
+                                extras: dict | None = None, operator: bool = False) -> dict | None:
+        """Whole-sequence outputs ``[N, T, ...]`` of the whole-sequence form (flat ``[N, T]``
         inputs, ``carry`` the previous step's ``state_keys`` or empty, ``extras`` the sequence's
-        ``extra_in_keys`` flat ``[N, T, ...]``; at least the outputs in ``wanted``, None: all),
-        or None where there is none; :meth:`run_sequence` takes it when gradients are wanted, and falls back to the
-        step-by-step reference where it raises :class:`~estimators.equations.Unfactorable`.
-        Estimators without one keep this default."""
+        ``extra_in_keys`` flat ``[N, T, ...]``; at least the outputs in ``wanted``, None: all;
+        ``operator``: its recursion on the C++ operator), for classes that declare
+        ``whole_sequence_class`` (:func:`~estimators.backends.sequence_path` decides when it
+        runs). :meth:`run_sequence` falls back to the steps where it returns None or raises
+        :class:`~estimators.equations.Unfactorable`."""
         return None
 
     def _differentiable_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None,
-                                 wanted=None) -> dict | None:
-        if type(self).differentiable_sequence is Estimator.differentiable_sequence:
-            return None
+                                 wanted=None, operator: bool = False) -> dict | None:
         inputs, carry, extras = self._flat_sequence(sequence, state)
         try:
-            outputs = self.differentiable_sequence(*inputs, carry, wanted, extras)
+            outputs = self.differentiable_sequence(*inputs, carry, wanted, extras, operator)
         except equations.Unfactorable:  # the reference step repairs such tracks in float64
             return None
         if outputs is None:
@@ -126,12 +125,14 @@ class Estimator(TensorDictModuleBase):
         batch, steps = sequence.batch_size[:-1], sequence.batch_size[-1]
         return {k: v.reshape(*batch, steps, *v.shape[2:]) for k, v in outputs.items()}
 
-    def _whole_sequence_checked(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
-        """The whole-sequence torch path for inference, None where a float32 posterior is not
+    def _whole_sequence_checked(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list,
+                                operator: bool = False) -> dict | None:
+        """The whole-sequence form for inference, None where a float32 posterior is not
         positive definite and ``float64_fallback`` is on: the step path then repairs those
         tracks in float64, as it would have step by step."""
         repairs = self.float64_fallback and sequence.get(keys.MEASUREMENT_Z).dtype != torch.float64
-        out = self._differentiable_sequence(sequence, state, [*wanted, *self.factorable_keys] if repairs else wanted)
+        out = self._differentiable_sequence(sequence, state, [*wanted, *self.factorable_keys] if repairs else wanted,
+                                            operator)
         if out is None or not repairs:
             return out
         if not all(bool(equations.is_positive_definite(out[k]).all()) for k in self.factorable_keys):
@@ -162,8 +163,6 @@ class Estimator(TensorDictModuleBase):
     def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
         """The no-gradient sequence on the fused kernels, in plain tensors (no tensordict per
         step): :meth:`native_sequence` decides whether it applies. None where it does not."""
-        if not self.native or type(self).native_sequence is Estimator.native_sequence or self.extra_in_keys:
-            return None
         inputs, carry, _ = self._flat_sequence(sequence, state)
         out = self.native_sequence(tuple(inputs), carry, wanted)
         if out is None:
@@ -171,17 +170,27 @@ class Estimator(TensorDictModuleBase):
         batch = sequence.batch_size
         return {k: out[k].reshape(*batch, *out[k].shape[2:]) for k in wanted}
 
+    # Which kernels exist for the class (estimators.backends decides when they run).
+    step_kernel = sequence_kernel = training_kernel = False
+
+    def kernel_components(self):
+        """The objects whose equations the kernels also compute (motion, measurement models)
+        and the tensors the step reads beyond :meth:`parameters`, or None where no kernel or
+        whole-sequence form computes this configuration."""
+        return None
+
+    def fast_paths_apply(self) -> bool:
+        """Whether the kernels and the whole-sequence form compute this configuration."""
+        return self.kernel_components() is not None
+
     def native_sequence(self, inputs: tuple, carry: dict, wanted: Sequence | None = None) -> dict | None:
-        """The whole sequence on the kernels: ``inputs`` ``[N, T, ...]`` (``is_init [N, T]``),
-        ``carry`` the state to continue (``[N, ...]``, or empty); outputs ``[N, T, ...]`` (at
-        least those in ``wanted``; None: all), or None where the kernel does not apply.
-        Estimators without a sequence kernel keep this default: their steps then run one by
-        one (each on :meth:`native_step` where that applies)."""
+        """The whole sequence on the sequence kernel (``sequence_kernel``): ``inputs``
+        ``[N, T, ...]`` (``is_init [N, T]``), ``carry`` the state to continue (``[N, ...]``, or
+        empty); outputs ``[N, T, ...]`` (at least those in ``wanted``; None: all)."""
         return None
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
-        """The step on the fused CPU kernel (:mod:`estimators.native`), or None where it does
-        not apply; estimators without a kernel keep this default."""
+        """The step on the step kernel (``step_kernel``, :mod:`estimators.native`)."""
         return None
 
     def state_spec(self, batch_shape: Sequence[int], dtype, device) -> dict:
@@ -213,15 +222,19 @@ class Estimator(TensorDictModuleBase):
         (None: all of :attr:`out_keys`)."""
         wanted = self.out_keys if out_keys is None else list(out_keys)
         self._check_sequence(sequence, state)  # once for the whole sequence: no path checks a step again
-        # Without gradients the kernels, else (or with gradients) the whole-sequence form;
-        # the steps one by one where neither applies.
+        # estimators.backends decides which path runs; a path that cannot finish (an
+        # unfactorable float32 posterior) leaves it to the steps.
+        inputs, carry, _ = self._flat_sequence(sequence, state)
+        path = backends.sequence_path(self, [*inputs, *carry.values()])
         fast = None
-        if not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
+        if path == backends.SEQUENCE_KERNEL:
             fast = self._native_sequence(sequence, state, wanted)
-            if fast is None:
-                fast = self._whole_sequence_checked(sequence, state, wanted)
-        else:
-            fast = self._differentiable_sequence(sequence, state, wanted)
+        elif path in (backends.RECURSION, backends.RECURSION_OPERATOR):
+            operator = path == backends.RECURSION_OPERATOR
+            if backends.needs_gradient((), self.parameters()):
+                fast = self._differentiable_sequence(sequence, state, wanted, operator)
+            else:
+                fast = self._whole_sequence_checked(sequence, state, wanted, operator)
         if fast is None and type(self).forward is Estimator.forward:
             fast = self._step_loop(sequence, state, wanted)
         if fast is not None:
@@ -272,7 +285,8 @@ class Estimator(TensorDictModuleBase):
     def _step_tensors(self, inputs: tuple, state: dict) -> dict:
         """One step on plain tensors: the kernel where it serves, else :meth:`step` (compiled
         with ``compile``), its unfactorable float32 tracks redone in float64."""
-        outputs = self.native_step(inputs, state) if self.native else None
+        native = backends.step_path(self, [*inputs, *state.values()]) == backends.NATIVE
+        outputs = self.native_step(inputs, state) if native else None
         if outputs is None:
             outputs = self._run_step(inputs, state)
             if self.float64_fallback and inputs[0].dtype != torch.float64:

@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import backends, keys, native_recursion
+from estimators import keys, native_recursion
 from estimators.equations import (Unfactorable, combine, fused_measurement, fused_update, initial_estimate, mix,
                                   mode_probabilities, predict)
 from estimators.native import all_known
@@ -149,7 +149,7 @@ def _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask,
     process_noise = torch.stack([m.process_noise(safe_dt) for m in models], 2)
     inputs = (transition_matrix.to(dtype), initial_probabilities.to(dtype), fused_z.to(dtype), fused_R.to(dtype), any_point,
               is_init, init_state, init_cov, transition, process_noise, carry)
-    if control is None and native and backends.recursion_serves(transition):
+    if native:  # estimators.backends.sequence_path chose the operator
         return native_recursion.recursion(*inputs), updates, z, R
     return recursion(*inputs, control=control), updates, z, R
 

@@ -156,30 +156,30 @@ class IMM(Estimator):
         measurement model, linear updates."""
         return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
 
-    def _kernel_serves(self, tensors) -> bool:
-        parameters = [self.transition_logits, *(m.log_noise_std for m in self.models)]
-        return len(self.models) <= native.MAX_MODELS and backends.native_serves(
-            self, tensors, [*self.models, self.measurement], parameters)
+    # What runs it (estimators.backends decides): the step and sequence kernels, the
+    # whole-sequence form of estimators.dense.
+    step_kernel = sequence_kernel = True
+
+    def kernel_components(self):
+        """The models the kernels also compute, and the tensors the step reads beyond its
+        parameters; None where they do not compute this filter (another measurement model,
+        unscented modes, more models than they hold)."""
+        if not self.fast_paths_apply() or len(self.models) > native.MAX_MODELS:
+            return None
+        return [*self.models, self.measurement], [self.transition_logits, *(m.log_noise_std for m in self.models)]
 
     def native_step(self, inputs, state):
-        if not self._kernel_serves([*inputs, *state.values()]):
-            return None
         return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def native_sequence(self, inputs, carry, wanted=None):
-        if not self._kernel_serves([*inputs, *carry.values()]):
-            return None
         return native.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
-        if backends.implementation(self) is not IMM or self.compile or not self.fast_paths_apply():
-            return None
-        native = self.native and backends.kernel_accepts([z, R, dt, *carry.values()])  # the recursion's operator
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
-                             is_init, self.initial_acceleration_std**2, carry, wanted, native)
+                             is_init, self.initial_acceleration_std**2, carry, wanted, operator)
 
     def step(self, z, R, mask, dt, is_init, state):
         """One step for any measurement model on ``[*B, r, ...]`` tensors: every mode an EKF
@@ -233,3 +233,4 @@ class IMM(Estimator):
 
 # The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
 backends.register(IMM, ("step", "mix_and_predict"))
+IMM.whole_sequence_class = IMM

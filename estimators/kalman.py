@@ -111,26 +111,25 @@ class KalmanFilter(Estimator):
         return eq.predict(state[keys.POSTERIOR_STATE], state[keys.POSTERIOR_COVARIANCE], self.motion.transition(dt),
                           self.motion.process_noise(dt))
 
-    def _serves(self, tensors) -> bool:
-        return backends.native_serves(self, tensors, [self.motion, self.measurement], [self.motion.log_noise_std])
+    # What runs it (estimators.backends decides): the step and sequence kernels, the
+    # whole-sequence form of estimators.dense.
+    step_kernel = sequence_kernel = True
+
+    def kernel_components(self):
+        """The models the kernels also compute, and the tensors the step reads beyond its
+        parameters; None where they do not compute this filter (another measurement model, UKF)."""
+        return ([self.motion, self.measurement], [self.motion.log_noise_std]) if self.fast_paths_apply() else None
 
     def native_step(self, inputs, state):
-        if not self._serves([*inputs, *state.values()]):
-            return None
         return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
     def native_sequence(self, inputs, carry, wanted=None):
-        if not self._serves([*inputs, *carry.values()]):
-            return None
         return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    wanted=wanted)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
-        if backends.implementation(self) is not KalmanFilter or self.compile or not self.fast_paths_apply():
-            return None
-        native = self.native and backends.kernel_accepts([z, R, dt, *carry.values()])  # the recursion's operator
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):
         return dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted,
-                            native=native)
+                            native=operator)
 
     def step(self, z, R, mask, dt, is_init, state):
         context = {k: state[k] for k in self.measurement.context_keys}
@@ -197,3 +196,4 @@ class UnscentedKalmanFilter(KalmanFilter):
 
 # The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
 backends.register(KalmanFilter, ("step", "initial_moments", "predicted_moments"))
+KalmanFilter.whole_sequence_class = KalmanFilter

@@ -81,6 +81,16 @@ class MotionModel(nn.Module):
         """``Q(dt) = std² Gamma Gammaᵀ ⊗ I₂``: ``[*B] -> [*B, 6, 6]``; the std cast to ``dt``'s dtype."""
         return self.noise_std.to(dt.dtype) ** 2 * _discrete_noise(dt)
 
+    # The kernels' code for the model's F (estimators/kernels/filters.cpp); None: no kernel knows it.
+    kernel_kind: int | None = None
+
+    def kernel_args(self) -> tuple[int, float, Tensor]:
+        """What the kernels need to compute this model's ``F`` and ``Q``: its kind, its turn
+        rate (rad/s, 0 for the models without one) and its noise std (detached)."""
+        if self.kernel_kind is None:
+            raise ValueError(f"{type(self).__name__}: no kernel computes this motion model")
+        return self.kernel_kind, float(getattr(self, "turn_rate", 0.0)), self.noise_std.detach()
+
     def forward(self, dt: Tensor) -> tuple[Tensor, Tensor]:
         return self.transition(dt), self.process_noise(dt)
 
@@ -101,6 +111,8 @@ class ConstantVelocity(MotionModel):
         (0.5, 0.0)
     """
 
+    kernel_kind = 0
+
     def transition(self, dt: Tensor) -> Tensor:
         return _per_axis(_entries([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], dt))
 
@@ -116,6 +128,8 @@ class ConstantAcceleration(MotionModel):
         >>> float(F[0, 4]), float(F[2, 4])
         (2.0, 2.0)
     """
+
+    kernel_kind = 1
 
     def transition(self, dt: Tensor) -> Tensor:
         return _per_axis(_entries([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]], dt))
@@ -148,6 +162,8 @@ class ConstantTurn(MotionModel):
             raise ValueError(f"turn_rate must be finite, got {turn_rate}")
         self.turn_rate = float(turn_rate)
 
+    kernel_kind = 2
+
     def transition(self, dt: Tensor) -> Tensor:
         w = self.turn_rate
         angle = w * dt
@@ -170,6 +186,7 @@ class ConstantTurn(MotionModel):
         return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()
 
 
-# The step kernel (estimators/kernels/filters.cpp) knows these three models by their kind.
+# The kernels (estimators/kernels/filters.cpp) compute these three models' equations, each
+# from its kernel_args().
 for _model in (ConstantVelocity, ConstantAcceleration, ConstantTurn):
     backends.register(_model, ("transition", "process_noise", "noise_std"))

@@ -66,13 +66,11 @@ import torch
 from torch import Tensor
 
 from estimators import keys, native_kalmannet, native_recursion
-from estimators.registry import implementation
 
 KERNELS = Path(__file__).with_name("kernels")
 SOURCES = tuple(KERNELS / name for name in ("ops.cpp", "filters.cpp", "recursion.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"))
 HEADERS = tuple(KERNELS / name for name in ("kernels.h", "simd.h", "kalmannet.h"))
 FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math"]
-KINDS = {"ConstantVelocity": 0, "ConstantAcceleration": 1, "ConstantTurn": 2}
 MAX_MODELS = 8  # kMaxModels in kernels.h: the IMM modes the step kernel holds in registers
 
 
@@ -220,13 +218,6 @@ def _register_fakes() -> None:
     native_recursion.register()
 
 
-def model_kind(model) -> int | None:
-    """The kernel's code for a motion model (the registry of :mod:`estimators.registry`, which
-    :mod:`estimators.backends` decides by, says which class's equations it has), or None."""
-    kernel_class = implementation(model)
-    return None if kernel_class is None else KINDS.get(kernel_class.__name__)
-
-
 def flat(t: Tensor, batch: int, *shape: int) -> Tensor:
     return t.reshape(batch, *shape).contiguous()
 
@@ -294,9 +285,10 @@ def _state_and_tables(models, n: int, initial_acceleration_variance, fallback, p
     state = flat(previous[keys.IMM_STATE if imm else keys.POSTERIOR_STATE], n, *slots, 6) if has_state else None
     covariance = flat(previous[keys.IMM_COVARIANCE if imm else keys.POSTERIOR_COVARIANCE], n, *slots, 6, 6) if has_state else None
     as_table = lambda t: None if t is None else t.detach().to("cpu", torch.float64).contiguous()
-    noise_variances = torch.stack([m.noise_std.detach() for m in models]).to("cpu", torch.float64) ** 2
-    return [probabilities, state, covariance, [model_kind(m) for m in models], [float(getattr(m, "turn_rate", 0.0)) for m in models],
-            noise_variances, as_table(transition), as_table(initial_probabilities), initial_acceleration_variance, fallback]
+    kinds, turn_rates, noise_stds = zip(*(m.kernel_args() for m in models))  # the models say what they are
+    noise_variances = torch.stack(noise_stds).to("cpu", torch.float64) ** 2
+    return [probabilities, state, covariance, list(kinds), list(turn_rates), noise_variances, as_table(transition),
+            as_table(initial_probabilities), initial_acceleration_variance, fallback]
 
 
 def _output_names(imm: bool) -> list:

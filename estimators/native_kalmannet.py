@@ -91,7 +91,7 @@ def run_kalmannet(
     :func:`train_kalmannet` for one).
 
     Args:
-        network: the :class:`~estimators.kalmannet.GainNetwork`, weights in ``z``'s dtype.
+        network: the :class:`~estimators.gain_network.GainNetwork`, weights in ``z``'s dtype.
         initial_hidden: ``vec(Q₀)``, ``vec(Σ₀)``, ``vec(S₀)``.
         state_scale: the network's units (6) or None.
         z, updates, transition, is_init, init_state: ``[N, T, P, 4]``, ``[N, T, P]`` (which

@@ -74,12 +74,12 @@ class OracleFilter(KalmanFilter):
         return eq.predict(state[keys.POSTERIOR_STATE], state[keys.POSTERIOR_COVARIANCE], self.motion.transition(dt),
                           self.motion.process_noise(dt), control)
 
-    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None):
+    known_input = True  # the recursion operator takes none: its whole sequence runs in torch
+
+    def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):
         """The whole sequence on the Kalman filter's recursion (:func:`~estimators.dense.run_kf`), the true acceleration a known
         input: ``F x + c`` with ``c`` the trapezoid's position and velocity increments and the
         acceleration itself (CV's ``F`` zeroes it), the same prediction as :meth:`predicted_moments`."""
-        if type(self) is not OracleFilter or self.compile:
-            return None
         now = self._true_acceleration(extras)  # [N, T, 2]
         before = carry.get(ORACLE_ACCELERATION, now[:, 0])[:, None]  # a new track's first step predicts nothing
         mean = 0.5 * (torch.cat([before, now[:, :-1]], 1) + now)
@@ -94,3 +94,6 @@ class OracleFilter(KalmanFilter):
         out = super().step(z, R, mask, dt, is_init, state)
         out[ORACLE_ACCELERATION] = self._true_acceleration(state)
         return out
+
+
+OracleFilter.whole_sequence_class = OracleFilter

@@ -14,7 +14,7 @@ from estimators.testing import random_sequence
 
 ESTIMATORS = {"KalmanFilter": KalmanFilter, "IMM": IMM, "KalmanNet": KalmanNet}
 N_POINTS = 2
-# Tracing the reference step's unrolled entries takes ~30 s for the KF and ~55 s for the IMM
+# Tracing the torch step takes ~13 s for the KF and ~24 s for the IMM
 # on two cores; KalmanNet's takes 3 s. The IMM's export runs with the slow tests.
 SLOW = pytest.mark.slow
 

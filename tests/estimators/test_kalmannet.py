@@ -12,7 +12,7 @@ from estimators import Estimator, KalmanFilter, KalmanNet, keys, rollout
 from estimators.implied_covariance import implied_covariance, normalised_innovation_squared
 from estimators.equations import initial_estimate, kalman_update
 from estimators.measurements import PositionVelocity
-from estimators.kalmannet import GainNetwork
+from estimators.gain_network import GainNetwork
 from estimators.motion import ConstantAcceleration
 from estimators.testing import random_covariance, random_sequence
 from estimators.training import guarded_step, truncated_windows

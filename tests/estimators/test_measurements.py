@@ -162,12 +162,12 @@ def test_ukf_equals_filterpy_unscented_kalman_filter(alpha, beta, kappa):
 
 
 def test_position_velocity_through_the_model_path_gives_todays_numbers():
-    """The generic (EKF) step with the default model equals the exact KF step, and the default
+    """The torch step (the EKF's, with the default model) equals the kernels, and the default
     keeps the fused kernel."""
     seq = random_sequence(batch=6, steps=12, n_points=3, dtype=torch.float64, seed=2)
     for estimator in (KalmanFilter().double(), IMM().double()):
         assert estimator.fast_paths_apply()
-        assert backends.choose(estimator, [seq[keys.MEASUREMENT_Z]], [estimator.measurement]) == backends.NATIVE
+        assert backends.choose(estimator, [seq[keys.MEASUREMENT_Z]]) == backends.NATIVE
         fast = rollout(estimator, seq)
 
         class Generic(type(estimator)):  # the same equations, but not the kernels' class
