@@ -345,7 +345,7 @@ class RadarClusterDataModule(L.LightningDataModule):
         convert_workers: processes for the conversion.
         train_split: the split ``fit`` trains on.
         val_split: the split ``fit`` validates on each epoch, and ``validate`` evaluates.
-        test_splits: the splits ``test`` evaluates, one dataloader each.
+        test_splits: the splits ``test`` evaluates, one dataloader each (default the held-out ``test``, ``eight``, ``follow``).
         predict_split: the split ``predict`` writes estimates for.
         pin_memory: pin batches for fast host-to-GPU copies.
         precision: ``float32`` or ``float64`` batches.
@@ -392,13 +392,13 @@ class RadarClusterDataModule(L.LightningDataModule):
             if not isinstance(split, str) or not split:
                 raise ValueError(f"{name}: {split!r}, expected a split name such as 'train' or 'validation'")
         if test_splits is not None and (isinstance(test_splits, str) or not all(isinstance(s, str) and s for s in test_splits)):
-            raise ValueError(f"test_splits: {test_splits!r}, expected a list of split names such as ['validation', 'eight']")
+            raise ValueError(f"test_splits: {test_splits!r}, expected a list of split names such as ['test', 'eight']")
         self.path, self.batch_size, self.num_workers = str(path), batch_size, num_workers
         self.shuffle_buffer, self.seed, self.generate, self.preset = shuffle_buffer, seed, generate, preset
         self.raw_path = raw_path or f"{str(path).rstrip('/')}-raw"
         self.convert_workers = convert_workers
         self.train_split, self.val_split, self.predict_split = train_split, val_split, predict_split
-        self.test_splits = list(test_splits) if test_splits is not None else ["validation", "eight", "follow"]
+        self.test_splits = list(test_splits) if test_splits is not None else ["test", "eight", "follow"]
         self.pin_memory, self.dtype = pin_memory, getattr(torch, precision)
         self.manifest: dict | None = None
 

@@ -6,6 +6,11 @@ quantity = ``sqrt(mean(x̃² + ỹ²))`` for position, velocity and acceleration
 on the 4-D position+velocity block (and its position and velocity parts) against the
 two-sided 95% χ² interval of 4 (2) dof; covariance volume ``sqrt(det P_pv)``.
 
+Innovation whiteness: the time-average autocorrelation of each step's whitened innovation
+(``L⁻¹ν``, ``S = LLᵀ``; the fused one, or the step's first update's for other measurement
+models) at lags 1-10 steps, ``innovation_autocorrelation_lag{k}``, and its mean over the lags:
+near 0 for a filter whose innovations are white (Bar-Shalom, Li, Kirubarajan 2001, §5.4.2).
+
 NIS is per step, after the step's updates: the step's points fused by their information
 (``R̄ = (Σ R_j⁻¹)⁻¹``, ``z̄ = R̄ Σ R_j⁻¹ z_j``, one update equal to the b sequential ones of a
 linear filter) against the prior, ``ν = z̄ − H x⁻``, ``S = H P⁻ Hᵀ + R̄``, judged with the
@@ -34,6 +39,7 @@ from torchmetrics import Metric
 from estimators import keys
 from estimators.equations import fused_measurement
 
+WHITENESS_LAGS = 10  # the innovation autocorrelation's lags, in steps
 QUANTITIES = {"position": keys.POSITION, "velocity": keys.VELOCITY, "acceleration": keys.ACCELERATION}
 PV = slice(0, 4)  # position+velocity block
 
@@ -70,14 +76,19 @@ def chi2_interval(dof: int, probability: float = 0.95) -> tuple[float, float]:
     return quantile(tail), quantile(1 - tail)
 
 
-def mahalanobis(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``rᵀC⁻¹r``, ``log sqrt(det C)`` and where C was positive definite."""
+def whiten(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``L⁻¹ r`` (``C = L Lᵀ``), ``log sqrt(det C)`` and where C was positive definite."""
     cholesky, info = torch.linalg.cholesky_ex(covariance)
     ok = info == 0
     eye = torch.eye(covariance.shape[-1], dtype=covariance.dtype, device=covariance.device)
     cholesky = torch.where(ok[..., None, None], cholesky, eye)
     whitened = torch.linalg.solve_triangular(cholesky, residual.unsqueeze(-1), upper=False).squeeze(-1)
-    log_volume = torch.log(torch.diagonal(cholesky, dim1=-2, dim2=-1)).sum(-1)
+    return whitened, torch.log(torch.diagonal(cholesky, dim1=-2, dim2=-1)).sum(-1), ok
+
+
+def mahalanobis(residual: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``rᵀC⁻¹r``, ``log sqrt(det C)`` and where C was positive definite."""
+    whitened, log_volume, ok = whiten(residual, covariance)
     return whitened.square().sum(-1), log_volume, ok
 
 
@@ -128,6 +139,8 @@ class EstimationMetrics(Metric):
             self.add_state(f"{name}_failed", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
             self.add_state(f"{name}_inside", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
         self.add_state("nis_dof_sum", torch.zeros((), dtype=f64), dist_reduce_fx="sum")
+        for name in ("cross", "left", "right", "pairs"):  # the whitened innovations' autocorrelation, per lag
+            self.add_state(f"whiteness_{name}", torch.zeros(WHITENESS_LAGS, dtype=f64), dist_reduce_fx="sum")
         if keep_traces:
             for name in ("trace_position_se", "trace_velocity_se", "trace_nees", "trace_nis", "trace_log_volume"):
                 self.add_state(name, [], dist_reduce_fx="cat")
@@ -182,13 +195,18 @@ class EstimationMetrics(Metric):
         # (needs the measurement and the prior beside the outputs; left out where absent). A
         # measurement other than (x, y, vx, vy) cannot be fused linearly: there the step's NIS
         # is the sum of its sequential updates' (independent innovations: n per update dof).
+        white = None  # each step's whitened innovation, for the whiteness test
         if n != keys.MEASUREMENT_DIM:
             counted_updates = updated & update_positive
             nis = torch.where(counted_updates, nis_update, 0.0).sum(-1)
             nis_ok = (updated == counted_updates).all(-1)
             dof = (n * counted_updates.sum(-1)).to(f64)
+            # The step's first update: independent of the next step's under a correct model.
+            first = updated.to(torch.int8).argmax(-1, keepdim=True)
+            whitened, _, _ = whiten(residual, torch.where(updated[..., None, None], innovation_cov, eye))
+            white = whitened.gather(-2, first[..., None].expand(*first.shape, n)).squeeze(-2)
         elif td.get(keys.MEASUREMENT_Z, None) is not None and td.get(keys.PRIOR_STATE, None) is not None:
-            nis, nis_ok, dof = step_nis(td, updated)
+            nis, nis_ok, dof, white = step_nis(td, updated)
         else:
             nis = dof = torch.zeros(batch, dtype=f64, device=td.device)
             nis_ok = torch.zeros(batch, dtype=torch.bool, device=td.device)
@@ -201,6 +219,8 @@ class EstimationMetrics(Metric):
         for d in dof[counted].unique().tolist():
             lo, hi = self._interval(int(d))
             self.nis_inside.add_((counted & (dof == d) & (nis >= lo) & (nis <= hi)).sum())
+        if white is not None and len(batch) >= 1:
+            self._accumulate_whiteness(torch.where(counted[..., None], white, 0.0), counted)
 
         if self.keep_traces:
             nan = float("nan")
@@ -209,6 +229,19 @@ class EstimationMetrics(Metric):
             self.trace_nees.append(torch.where(nees_valid & positive, nees, nan)[step_mask])
             self.trace_nis.append(torch.where(counted, nis, nan)[step_mask])
             self.trace_log_volume.append(torch.where(volume_valid & positive, log_volume, nan)[step_mask])
+
+    def _accumulate_whiteness(self, white: Tensor, valid: Tensor) -> None:
+        """Bar-Shalom's time-average autocorrelation of the whitened innovations ``w [*B, T, d]``
+        (Bar-Shalom, Li, Kirubarajan 2001, §5.4.2): per lag k, ``Σ w_tᵀ w_{t+k}`` and the two
+        sums of squares over the pairs of steps ``(t, t+k)`` of one row where both have one."""
+        steps = white.shape[-2]
+        for lag in range(1, min(WHITENESS_LAGS, steps - 1) + 1):
+            pair = valid[..., :-lag] & valid[..., lag:]
+            a, b = white[..., :-lag, :], white[..., lag:, :]
+            self.whiteness_cross[lag - 1] += (a * b).sum(-1)[pair].sum()
+            self.whiteness_left[lag - 1] += a.square().sum(-1)[pair].sum()
+            self.whiteness_right[lag - 1] += b.square().sum(-1)[pair].sum()
+            self.whiteness_pairs[lag - 1] += pair.sum()
 
     def _interval(self, dof: int) -> tuple[float, float]:
         """The two-sided χ² interval of ``dof`` degrees of freedom (cached)."""
@@ -251,6 +284,12 @@ class EstimationMetrics(Metric):
             result[f"{name}_inside_95"] = ratio(getattr(self, f"{name}_inside"), getattr(self, f"{name}_count"))
             result[f"{name}_not_positive_definite"] = getattr(self, f"{name}_failed").item()
         result["nis_dof_mean"] = ratio(self.nis_dof_sum, self.nis_count)  # the mean a consistent filter's NIS has
+        # Near 0 for white innovations (the std of each lag's value about 1/sqrt(pairs x dof)).
+        scale = (self.whiteness_left * self.whiteness_right).sqrt()
+        correlation = torch.where(scale > 0, self.whiteness_cross / scale.clamp_min(1e-300), float("nan"))
+        for lag in range(1, WHITENESS_LAGS + 1):
+            result[f"innovation_autocorrelation_lag{lag}"] = correlation[lag - 1].item()
+        result["innovation_autocorrelation_mean"] = correlation.nanmean().item()
         mean_log_volume = ratio(self.volume_sum, self.volume_count)
         result["covariance_volume_geomean"] = math.exp(mean_log_volume) if mean_log_volume == mean_log_volume else nan
         return result
@@ -274,11 +313,12 @@ class EstimationMetrics(Metric):
         }
 
 
-def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-step NIS of the updated points fused (:func:`fused_measurement`) against the prior.
 
-    Returns ``(nis, ok, dof)``, each ``[*B]``: ``ok`` where the prior's observed block and
-    ``S`` are known and positive definite; ``dof = 2 + velocity_rank`` (4 without the key).
+    Returns ``(nis, ok, dof, whitened)``, each ``[*B]`` but ``whitened [*B, 4]`` (``L⁻¹ ν``,
+    ``S = L Lᵀ``): ``ok`` where the prior's observed block and ``S`` are known and positive
+    definite; ``dof = 2 + velocity_rank`` (4 without the key).
     """
     f64 = torch.float64
     z, R = td.get(keys.MEASUREMENT_Z).to(f64), td.get(keys.MEASUREMENT_R).to(f64)
@@ -288,7 +328,8 @@ def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tenso
     finite = torch.isfinite(prior_cov).all((-1, -2)) & torch.isfinite(prior_state).all(-1)
     eye = torch.eye(4, dtype=f64, device=z.device)
     innovation_cov = torch.where(finite[..., None, None], prior_cov + fused_R, eye)
-    nis, _, positive = mahalanobis(torch.nan_to_num(fused_z - prior_state), innovation_cov)
+    whitened, _, positive = whiten(torch.nan_to_num(fused_z - prior_state), innovation_cov)
+    nis = whitened.square().sum(-1)
     rank = td.get(keys.MEASUREMENT_VELOCITY_RANK, None)
     dof = torch.full_like(nis, 4.0) if rank is None else 2.0 + rank.to(f64).clamp(0, 2)
-    return nis, finite & positive, dof
+    return nis, finite & positive, dof, whitened

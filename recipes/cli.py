@@ -23,7 +23,7 @@ COMMANDS = {
     "data": "simulate or convert a RadarScenes-layout dataset (kalmanbench data --help)",
     "fit": "train an estimator (LightningCLI: kalmanbench fit --config recipes/configs/kalmannet.yaml)",
     "validate": "validation metrics of an estimator (LightningCLI, like fit)",
-    "test": "test metrics on validation, eight and follow (LightningCLI, like fit)",
+    "test": "test metrics on the held-out test split, eight and follow (LightningCLI, like fit)",
     "predict": "estimates to Parquet (LightningCLI, like fit)",
 }
 OPTIONS = {

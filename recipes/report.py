@@ -100,7 +100,9 @@ ALL_FIELDS = [("position_rmse", "RMSE pos"), ("velocity_rmse", "RMSE vel"), ("ac
               ("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"), ("nis_dof_mean", "NIS dof"),
               ("nis_inside_95", "NIS in 95%"), ("covariance_volume_geomean", "cov. volume")]
 CONSISTENCY_FIELDS = [("nees_mean", "NEES"), ("nees_inside_95", "NEES in 95%"), ("nis_mean", "NIS"),
-                      ("nis_dof_mean", "NIS dof"), ("nis_inside_95", "NIS in 95%")]
+                      ("nis_dof_mean", "NIS dof"), ("nis_inside_95", "NIS in 95%"),
+                      ("innovation_autocorrelation_lag1", "innovation autocorr. lag 1"),
+                      ("innovation_autocorrelation_mean", "mean lags 1-10")]
 CALIBRATION_FIELDS = [(CALIBRATION, "nees_mean", "NEES, z = truth + noise from R"),
                       (CALIBRATION, "nees_inside_95", "in 95%"),
                       (CALIBRATION, "nis_mean", "NIS (cal.)"), (CALIBRATION, "nis_dof_mean", "NIS dof"),
@@ -198,6 +200,23 @@ def table_training(trained: dict) -> str:
     header = ["estimator", "data seed", "init seed", "targets", *(label for _, label in fields),
               "best after the first third", "max epochs", "patience"]
     return markdown_table(header, rows)
+
+
+def table_fitted(config: dict, seeds: list) -> str:
+    """A row per fitted estimator and seed: its R position scale (fitted on the training split)
+    and its turn rate (candidates from the training split, chosen on the validation split)."""
+    scales, turns = config.get("position_noise_scale_per_seed", {}), config.get("turn_rate_per_seed", {})
+    rows = []
+    for name in dict.fromkeys([*scales, *turns]):
+        for i, seed in enumerate(seeds):
+            scale = (scales.get(name) or [None] * len(seeds))[i]
+            turn = (turns.get(name) or [None] * len(seeds))[i] or {}
+            candidates = ", ".join(f"{c:g} ({_fmt(r)} m)" for c, r in zip(turn.get("candidates", []),
+                                                                         turn.get("validation_position_rmse", [])))
+            rows.append([name, str(seed), _fmt(scale) if scale is not None else "–", candidates or "–",
+                         _fmt(turn["chosen"]) if "chosen" in turn else "–"])
+    return markdown_table(["estimator", "data seed", "R position scale (train)",
+                           "turn-rate candidates, rad/s (validation position RMSE)", "turn rate chosen, rad/s"], rows)
 
 
 def table_data(data: dict) -> str:
@@ -381,10 +400,15 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "is then what R does not describe, split into its position and velocity parts (2 dof each).", "",
                   table_calibration(results), ""]
     drives = [s for s in SCENE_SPLITS.values() if present(s)]
-    if drives:
-        lines += ["## Consistency on the drives: NEES and NIS of each continuous track", "",
+    if drives or present(HELD_OUT):
+        lines += ["## Consistency on the test split and the drives: NEES, NIS and innovation whiteness", "",
                   "NEES on position+velocity (4 dof; its 95% interval is that of 4 dof), NIS per step with its mean degrees "
-                  "of freedom (2 + velocity rank) beside it.", "", table_consistency(results, drives), ""]
+                  "of freedom (2 + velocity rank) beside it; no per-update NIS, since a step's points share one contour "
+                  "offset and are not independent. Whiteness: the time-average autocorrelation of each step's whitened "
+                  "innovation (the fused one; a raw-detection filter's first update of the step) at lag 1 and its mean over "
+                  "lags 1-10 steps, near 0 (within a few hundredths here) for white innovations; a bias that persists over "
+                  "steps makes it positive.", "",
+                  table_consistency(results, [s for s in (HELD_OUT, *drives) if present(s)]), ""]
     if MEASUREMENT in results:
         lines += ["## What R does not describe: the measurement's own error", "",
                   "The measurement row's position NEES would be 2 if R described its error; its mean error is the part of the "
@@ -410,6 +434,12 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "Simulated data know the object's centre; real RadarScenes does not. Trained against it, KalmanNet can learn "
                   "the contour offset that the reproduction's centroid targets contain.", "",
                   table_all({n: results[n] for n in ("KalmanNet", EXTRA) if n in results}, splits), ""]
+    if metrics["config"].get("position_noise_scale_per_seed") or metrics["config"].get("turn_rate_per_seed"):
+        lines += ["## Fitted on the training split, chosen on the validation split", "",
+                  "The visible-face row's R position scale is fitted on the training split against the true centre; its two "
+                  "turn modes take the quantile (75, 90, 95, 99%) of the training split's true yaw rates with the lowest "
+                  "position RMSE on the validation split. No number of the test split or the drives enters either.", "",
+                  table_fitted(metrics["config"], seeds), ""]
     if metrics["config"].get("trained"):
         lines += ["## Training (early stopping on the validation loss; the best epoch's weights kept)", "",
                   "Per trained row and seed; converged where the best epoch is not in the first third of the epochs run.",

@@ -54,6 +54,7 @@ from estimators.baseline import MeasurementBaseline
 from estimators.imm import DEFAULT_TURN_RATE
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
+from recipes.motion_fit import QUANTILES, candidate_turn_rates, with_turn_rate
 from recipes.noise_fit import position_noise_scale, scale_position_noise
 from recipes.task import TARGET_KEYS, EstimatorTask, class_name
 
@@ -128,6 +129,9 @@ class Row:
     # the true centre (recipes/noise_fit.py): for a model that predicts where on the object the
     # point lies, whose spread is less than the converter's white offset term.
     fit_position_noise: bool = False
+    # Its IMM's turn modes at the turn rate chosen on each seed's validation split among the
+    # training split's yaw-rate quantiles (recipes/motion_fit.py), instead of the default.
+    fit_turn_rate: bool = False
 
 
 def _imm(learnable: bool, measurement=None) -> IMM:
@@ -155,7 +159,7 @@ def estimators(seed: int) -> dict[str, Row]:
         DETECTION_ROWS[1]: Row(KalmanFilter(ConstantAcceleration(0.5), RadarDetection()), measurement="detections"),
         # The untuned IMM with the visible-face model of a car's nominal size (4.5 x 1.8 m): the
         # fused point is where the radar sees the car, not its centre.
-        VISIBLE_FACE_ROW: Row(_imm(False, VisibleFace(4.5, 1.8)), fit_position_noise=True),
+        VISIBLE_FACE_ROW: Row(_imm(False, VisibleFace(4.5, 1.8)), fit_position_noise=True, fit_turn_rate=True),
     }
 
 
@@ -418,6 +422,7 @@ class SeedData:
         self.scenes = [s for s in SCENES if splits.get(s, {}).get("windows", 0) > 0]
         self.made: dict[tuple, RadarClusterDataModule] = {}
         self.noise_scales: dict[str, float] = {}  # a fit_position_noise row's factor, by row
+        self.turn_rates: dict[str, dict] = {}  # a fit_turn_rate row's candidates, their validation RMSE and the choice
 
     def datamodule(self, targets: str, batch_size: int, measurement: str = "cartesian") -> RadarClusterDataModule:
         """One checked data module per (targets, batch size, measurement form), shared by training and evaluation."""
@@ -442,6 +447,26 @@ class SeedData:
                  f"{self.noise_scales[name]:.3g} x the converter's R")
         scale = self.noise_scales[name]
         return lambda batch: scale_position_noise(batch, scale)
+
+    def fitted_turn_rate(self, row: Row, name: str, estimator: IMM, dtype: torch.dtype) -> IMM:
+        """``estimator`` with its turn modes at the candidate (quantiles of this seed's training
+        split's yaw rates) whose position RMSE on the validation split is the lowest."""
+        train = self.datamodule("ground_truth", EVALUATION_WINDOWS["cartesian"])._loader("train", train=False)
+        candidates = candidate_turn_rates(train)
+        truth = self.datamodule("ground_truth", EVALUATION_WINDOWS[row.measurement], row.measurement)
+        transform = self.fitted_noise(row, name) or (lambda batch: batch)
+        validation = EvaluationSet(lambda: map(transform, truth._loader(SELECTION, train=False)))
+        scores = {}
+        for rate in dict.fromkeys(candidates):
+            (values, _), = evaluate_sets(with_turn_rate(estimator, rate).eval(), [(SELECTION, validation)],
+                                         row.measurement, dtype).values()
+            scores[rate] = values["position_rmse"]
+        chosen = min(scores, key=scores.get)
+        self.turn_rates[name] = {"quantiles": list(QUANTILES), "candidates": candidates,
+                                 "validation_position_rmse": [scores[c] for c in candidates], "chosen": chosen}
+        _say(f"seed {self.data_seed}: {name}'s turn rate, chosen on the validation split among the training split's "
+             f"yaw-rate quantiles {candidates} rad/s: {chosen} rad/s")
+        return with_turn_rate(estimator, chosen)
 
     def sets(self, measurement: str, row: Row, name: str) -> dict[str, EvaluationSet]:
         """The evaluation sets of estimator ``name`` (``row``), in report order, with the
@@ -529,11 +554,11 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
     results = [{} for _ in worlds]
     traces, trained, described = {}, {}, {}
     for name, row in rows[0].items():
-        if (row.needs_truth or row.trained_on == "ground_truth" or row.fit_position_noise) and not simulated:
+        if (row.needs_truth or row.trained_on == "ground_truth" or row.fit_position_noise or row.fit_turn_rate) and not simulated:
             _say(f"no ground truth in this data: the {name!r} row is left out")
             continue
         described[name] = repr(row.estimator.double() if precision == "float64" else row.estimator)
-        if row.trained_on is None and not row.fit_position_noise:
+        if row.trained_on is None and not (row.fit_position_noise or row.fit_turn_rate):
             # The same estimator on every seed: rolled out once over every seed's sets.
             estimator = (row.estimator.double() if precision == "float64" else row.estimator).eval()
             clock.seed_index = 0
@@ -569,6 +594,8 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                                                **{k: v for k, v in info.items() if k not in ("max_epochs", "patience")},
                                                "warmup_steps": task.warmup_steps})
                 estimator = task.estimator
+            if row.fit_turn_rate:
+                estimator = clock(f"fit {name}'s turn rate", lambda: world.fitted_turn_rate(row, name, estimator, dtype))
             estimator = estimator.eval()
             _say(f"seed {world.data_seed}: evaluating {name}")
             sets = list(world.sets(row.measurement, row, name).items())
@@ -602,7 +629,9 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                  "clusters_kept": {s: mean_over_seeds(v) for s, v in kept.items()}, "clusters_kept_per_seed": kept},
         "config": {"study": asdict(config), "estimators": described, "trained": _rounded(trained),
                    "position_noise_scale_per_seed": {n: _rounded([w.noise_scales.get(n) for w in worlds])
-                                                     for n in dict.fromkeys(k for w in worlds for k in w.noise_scales)}},
+                                                     for n in dict.fromkeys(k for w in worlds for k in w.noise_scales)},
+                   "turn_rate_per_seed": {n: _rounded([w.turn_rates.get(n) for w in worlds])
+                                          for n in dict.fromkeys(k for w in worlds for k in w.turn_rates)}},
         "versions": _versions(),
         "results": combine_seeds([_rounded(r) for r in results]),
     }

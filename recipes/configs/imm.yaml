@@ -35,4 +35,4 @@ data:
   path: data/clusters
   batch_size: 64
   preset: default
-  test_splits: [validation, eight, follow]
+  test_splits: [test, eight, follow]

@@ -136,3 +136,40 @@ def test_no_valid_data_gives_nan_not_zero():
     metric = EstimationMetrics()
     metric.update(td)
     assert np.isnan(metric.compute()["position_rmse"])
+
+
+def _whiteness(estimator, seq):
+    from estimators import rollout
+
+    metric = EstimationMetrics()
+    with torch.no_grad():
+        metric.update(rollout(estimator, seq).update(seq))
+    return metric.compute()
+
+
+def test_innovation_whiteness_near_zero_for_the_true_model_and_not_for_a_wrong_one():
+    from estimators import ConstantAcceleration, ConstantVelocity, KalmanFilter
+    from estimators.testing import random_sequence
+
+    # The generator's own motion (CA, acceleration increments of std 0.5) and R: white innovations.
+    seq = random_sequence(batch=256, steps=60, n_points=2, dtype=torch.float64, seed=5, missed_probability=0.1)
+    right = _whiteness(KalmanFilter(ConstantAcceleration(0.5)).double(), seq)
+    pairs = 256 * 50 * 4  # about the pairs per lag times the dof: each lag's std is 1/sqrt of it
+    for lag in range(1, 11):
+        assert abs(right[f"innovation_autocorrelation_lag{lag}"]) < 5 / pairs**0.5, lag
+    # A constant-velocity model with almost no noise lags the accelerating truth: its innovations
+    # keep their sign from step to step.
+    wrong = _whiteness(KalmanFilter(ConstantVelocity(0.01)).double(), seq)
+    assert wrong["innovation_autocorrelation_lag1"] > 0.3
+    assert wrong["innovation_autocorrelation_mean"] > 10 * abs(right["innovation_autocorrelation_mean"])
+
+
+def test_innovation_whiteness_on_raw_detections_uses_each_steps_first_update():
+    from estimators import ConstantAcceleration, KalmanFilter
+    from estimators.measurements import RadarDetection
+    from estimators.testing import random_radar_sequence
+
+    seq = random_radar_sequence(batch=128, steps=60, dtype=torch.float64)
+    out = _whiteness(KalmanFilter(ConstantAcceleration(0.5), RadarDetection()).double(), seq)
+    assert all(np.isfinite(out[f"innovation_autocorrelation_lag{lag}"]) for lag in range(1, 11))
+    assert abs(out["innovation_autocorrelation_lag1"]) < 0.1

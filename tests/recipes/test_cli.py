@@ -28,8 +28,9 @@ def test_test_imm_writes_metrics(smoke_clusters, in_tmp, capsys):
     metrics = list(in_tmp.glob("runs/imm/version_*/metrics.csv"))
     assert metrics, "CSV logger wrote nothing"
     text = metrics[0].read_text()
-    for split in ("validation", "eight", "follow"):
+    for split in ("test", "eight", "follow"):  # the held-out split by default, not validation
         assert f"test/{split}/position_rmse" in text
+    assert "test/validation/" not in text
     header, row = text.strip().splitlines()[:2]
     values = dict(zip(header.split(","), row.split(",")))
     assert 0 < float(values["test/eight/position_rmse"]) < 50
@@ -108,14 +109,14 @@ def test_schema_mismatch_is_named(smoke_clusters, tmp_path, in_tmp, capsys):
     path, _ = smoke_clusters
     broken = tmp_path / "broken"
     shutil.copytree(path, broken)
-    for file in (broken / "validation").glob("*.parquet"):
+    for file in (broken / "test").glob("*.parquet"):
         table = pq.read_table(file)
         z = table.column("z").combine_chunks().flatten().to_numpy()
         narrow = pa.FixedSizeListArray.from_arrays(pa.array(z.reshape(-1, 16)[:, :12].reshape(-1)), 12)
         pq.write_table(table.set_column(table.schema.get_field_index("z"), "z", narrow), file)
     assert _run("test", "--config", str(CONFIGS / "imm.yaml"), f"--data.path={broken}") == 1
     err = capsys.readouterr().err
-    assert "'z'" in err and "validation" in err
+    assert "'z'" in err and "test" in err
 
 
 def test_one_run_logs_to_one_folder_and_prints_one_table(smoke_clusters, in_tmp, capsys):
@@ -128,7 +129,7 @@ def test_one_run_logs_to_one_folder_and_prints_one_table(smoke_clusters, in_tmp,
     assert not (in_tmp / "runs" / "imm" / "version_2").exists()
     out = capsys.readouterr().out
     assert out.count("position_rmse") == 2  # one table a run, the splits as columns
-    assert "validation" in out.splitlines()[[i for i, l in enumerate(out.splitlines()) if l.startswith("metric")][0]]
+    assert "test" in out.splitlines()[[i for i, l in enumerate(out.splitlines()) if l.startswith("metric")][0]]
 
 
 def test_predictions_carry_their_identity_and_provenance_and_join_the_dataset(smoke_clusters, in_tmp):

@@ -99,7 +99,7 @@ def test_every_number_in_the_report_is_the_one_in_metrics_json(two_runs):
     checked = 0
     for heading, rows in tables.items():
         header, body = rows[0], rows[1:]
-        if heading.startswith("Every estimator") or heading.startswith("Consistency on the drives"):
+        if heading.startswith("Every estimator") or heading.startswith("Consistency on the test split"):
             fields = [f for f, _ in (ALL_FIELDS if heading.startswith("Every") else CONSISTENCY_FIELDS)]
             for split, name, *values in body:
                 for field, value in zip(fields, values, strict=True):
@@ -119,8 +119,8 @@ def test_every_number_in_the_report_is_the_one_in_metrics_json(two_runs):
                     _check_cell(value, results[name][scene], field)
                     checked += 1
     assert checked > 300
-    drives = next(rows for h, rows in tables.items() if h.startswith("Consistency on the drives"))
-    assert {row[0] for row in drives[1:]} == {"eight_continuous", "follow_continuous"}
+    drives = next(rows for h, rows in tables.items() if h.startswith("Consistency on the test split"))
+    assert {row[0] for row in drives[1:]} == {"test", "eight_continuous", "follow_continuous"}
     assert {"IMM", "KalmanNet", "Measurement"} <= {row[1] for row in drives[1:]}
 
 
