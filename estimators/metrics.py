@@ -112,7 +112,7 @@ class EstimationMetrics(Metric):
         >>> metric = EstimationMetrics()
         >>> metric.update(rollout(KalmanFilter(), seq).update(seq))
         >>> sorted(metric.compute())[:3]
-        ['acceleration_rmse', 'covariance_volume_geomean', 'mae_ax']
+        ['acceleration_rmse', 'covariance_volume_geomean', 'innovation_autocorrelation_lag1']
     """
 
     full_state_update = False

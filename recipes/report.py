@@ -219,6 +219,28 @@ def table_fitted(config: dict, seeds: list) -> str:
                            "turn-rate candidates, rad/s (validation position RMSE)", "turn rate chosen, rad/s"], rows)
 
 
+R_TEST_FIELDS = [("count", "steps"), ("mean_radial", "mean radial (m)"), ("model_offset_radial", "model's offset radial (m)"),
+                 ("left_mean_radial", "left radial mean (m)"), ("mean_tangential", "mean tangential (m)"),
+                 ("std_radial", "std radial (m)"), ("left_std_radial", "left std radial (m)"),
+                 ("std_tangential", "std tangential (m)"), ("R_std_radial", "R std radial (m)"),
+                 ("model_R_std_radial", "model R std radial (m)"), ("R_std_tangential", "R std tangential (m)"),
+                 ("model_R_std_tangential", "model R std tangential (m)")]
+
+
+def table_r_test(per_seed: list[dict]) -> str:
+    """Per aspect bin: each :data:`R_TEST_FIELDS` value, the mean over seeds (steps: their sum)."""
+    rows = []
+    for i, first in enumerate(per_seed[0]["bins"]):
+        values = [seed["bins"][i] for seed in per_seed]
+        cells = []
+        for field, _ in R_TEST_FIELDS:
+            numbers = [v[field] for v in values if v.get(field) is not None]
+            total = sum(numbers) if field == "count" else (sum(numbers) / len(numbers) if numbers else None)
+            cells.append(str(int(total)) if field == "count" else _fmt(total))
+        rows.append([first["aspect_deg"], *cells])
+    return markdown_table(["aspect (deg)", *(label for _, label in R_TEST_FIELDS)], rows)
+
+
 def table_data(data: dict) -> str:
     """Per split: its windows and the fraction of its clusters they keep, over seeds."""
     windows, kept = data.get("windows", {}), data.get("clusters_kept", {})
@@ -434,6 +456,14 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "Simulated data know the object's centre; real RadarScenes does not. Trained against it, KalmanNet can learn "
                   "the contour offset that the reproduction's centroid targets contain.", "",
                   table_all({n: results[n] for n in ("KalmanNet", EXTRA) if n in results}, splits), ""]
+    if metrics.get("r_test_per_seed"):
+        lines += ["## The R test: the measurement's position error per aspect, beside the models", "",
+                  "The held-out test split, every step of a moving target: the fused point's error in the line-of-sight frame "
+                  "(radial: away from the sensor; tangential across it), binned by aspect (the angle between the line of "
+                  "sight and the heading: 0° the sensor sees the rear, 90° the side, 180° the front). Beside it the offset "
+                  "the visible-face model predicts, what it leaves (left), and the standard deviations the converter's R "
+                  "gives and the visible-face row's scaled R. A white R is right where the mean is 0 and the standard "
+                  "deviations match. Means over the seeds.", "", table_r_test(metrics["r_test_per_seed"]), ""]
     if metrics["config"].get("position_noise_scale_per_seed") or metrics["config"].get("turn_rate_per_seed"):
         lines += ["## Fitted on the training split, chosen on the validation split", "",
                   "The visible-face row's R position scale is fitted on the training split against the true centre; its two "

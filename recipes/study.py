@@ -56,6 +56,7 @@ from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
 from recipes.motion_fit import QUANTILES, candidate_turn_rates, with_turn_rate
 from recipes.noise_fit import position_noise_scale, scale_position_noise
+from recipes.r_test import aspect_table
 from recipes.task import TARGET_KEYS, EstimatorTask, class_name
 
 SCENES = ("eight", "follow")
@@ -605,6 +606,13 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                 results[world.index].setdefault(name, {})[split] = values
                 if trace is not None:
                     traces.setdefault(name, {})[split] = trace
+    r_tests = []  # the R test of each seed's held-out split, with the visible-face row's model and scale
+    if VISIBLE_FACE_ROW in described and simulated:
+        model = rows[0][VISIBLE_FACE_ROW].estimator.measurement
+        for world in worlds:
+            clock.seed_index = world.index
+            loader = world.datamodule("ground_truth", EVALUATION_WINDOWS["cartesian"])._loader(HELD_OUT, train=False)
+            r_tests.append(clock("R test", lambda: aspect_table(loader, model, world.noise_scales.get(VISIBLE_FACE_ROW, 1.0))))
     manifests = [world.manifest for world in worlds]
     names = list(dict.fromkeys(s for m in manifests for s in m["splits"]))
 
@@ -634,6 +642,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                                           for n in dict.fromkeys(k for w in worlds for k in w.turn_rates)}},
         "versions": _versions(),
         "results": combine_seeds([_rounded(r) for r in results]),
+        "r_test_per_seed": _rounded(r_tests),
     }
     clock.seed_index = 0
     clock("report", lambda: write_report(out, metrics, traces, clock.seconds, clock.per_seed))

@@ -1,0 +1,91 @@
+"""The R test: what the fused measurement's error is, per aspect, beside what the models say.
+
+For every step with a point and a known true state of a moving target, the fused point's
+position error ``e = z̄ − p`` (``p`` the true centre) is written in the line-of-sight frame
+(radial: along ``u``, from the sensor to the centre, positive away from the sensor;
+tangential: ``u`` turned by +90°). The steps are binned by aspect, the angle between ``u`` and
+the target's heading (0°: it drives away and the sensor sees its rear; 90°: its side; 180°: its
+front). Per bin: the measured mean and standard deviations of ``e``; the offset a
+measurement model predicts, ``h(x) − p`` (the visible face of a nominal box), and the mean and
+standard deviations of what it leaves, ``z̄ − h(x)``; and the standard deviations ``R̄`` gives
+(the converter's, and scaled as the visible-face row uses it). A white, zero-mean R is right
+where the measured mean is near 0 and the standard deviations match R's.
+
+Example:
+    >>> import torch
+    >>> from estimators import PositionVelocity, keys
+    >>> from estimators.testing import random_sequence
+    >>> seq = random_sequence(batch=16, steps=20, n_points=2, dtype=torch.float64)
+    >>> seq[keys.MEASUREMENT_SENSOR_POSE] = torch.zeros(16, 20, 2, 3, dtype=torch.float64)  # a sensor at the origin
+    >>> table = aspect_table([seq], PositionVelocity())
+    >>> len(table["bins"]), table["bins"][0]["aspect_deg"]
+    (6, '0-30')
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import torch
+from tensordict import TensorDictBase
+
+from estimators import keys
+from estimators.equations import fused_measurement
+
+ASPECT_BINS = (0, 30, 60, 90, 120, 150, 180)  # degrees
+MIN_SPEED = 2.0  # m/s: the heading is defined by the motion above it
+
+
+def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float = 1.0) -> dict:
+    """The per-aspect statistics above over ``batches`` (each needing the true state and, for a
+    model with a context, ``("measurement", "sensor_pose")``); ``position_scale`` the factor on
+    R̄'s position block the model is used with."""
+    columns: dict[str, list[torch.Tensor]] = {k: [] for k in ("aspect", "error", "offset", "R")}
+    for batch in batches:
+        z, R, mask = (batch.get(k).double() if batch.get(k).is_floating_point() else batch.get(k)
+                      for k in (keys.MEASUREMENT_Z, keys.MEASUREMENT_R, keys.MEASUREMENT_MASK))
+        fused_z, fused_R, any_point = fused_measurement(z, R, mask)
+        truth = batch.get(keys.TARGET_STATE).double()
+        known = any_point & batch.get(keys.TARGET_MASK)[..., :4].all(-1)
+        if keys.STEP_MASK in batch.keys():
+            known = known & batch.get(keys.STEP_MASK)
+        speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
+        if keys.MEASUREMENT_SENSOR_POSE not in batch.keys(True):
+            raise ValueError(f"aspect_table: the batches need {keys.MEASUREMENT_SENSOR_POSE!r} (the line of sight)")
+        pose = batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double()  # a step is one scan of one sensor
+        sight = truth[..., :2] - pose[..., :2]
+        distance = torch.linalg.vector_norm(sight, dim=-1)
+        use = known & (speed >= MIN_SPEED) & (distance > 0)
+        u = sight[use] / distance[use][:, None]
+        frame = torch.stack([u, torch.stack([-u[:, 1], u[:, 0]], -1)], -2)  # rows: radial, tangential
+        heading = truth[..., 2:4][use] / speed[use][:, None]
+        columns["aspect"].append(torch.rad2deg(torch.acos((u * heading).sum(-1).clamp(-1, 1))))
+        columns["error"].append((frame @ (fused_z[..., :2][use] - truth[..., :2][use])[..., None])[..., 0])
+        context = {k: pose[use] for k in model.context_keys}
+        predicted = model.h(truth[use], context)[..., :2]
+        columns["offset"].append((frame @ (predicted - truth[..., :2][use])[..., None])[..., 0])
+        columns["R"].append(frame @ fused_R[..., :2, :2][use] @ frame.mT)
+    if not columns["aspect"] or sum(len(a) for a in columns["aspect"]) == 0:
+        raise ValueError("aspect_table: no step with a point, a known true state and a moving target")
+    aspect, error, offset, R = (torch.cat(columns[k]) for k in ("aspect", "error", "offset", "R"))
+    bins = []
+    for low, high in zip(ASPECT_BINS[:-1], ASPECT_BINS[1:]):
+        inside = (aspect >= low) & ((aspect < high) | (high == ASPECT_BINS[-1]))
+        count = int(inside.sum())
+        row = {"aspect_deg": f"{low}-{high}", "count": count}
+        if count:
+            e, o, r = error[inside], offset[inside], R[inside]
+            left = e - o
+            row.update({
+                "mean_radial": float(e[:, 0].mean()), "mean_tangential": float(e[:, 1].mean()),
+                "std_radial": float(e[:, 0].std(correction=0)), "std_tangential": float(e[:, 1].std(correction=0)),
+                "model_offset_radial": float(o[:, 0].mean()), "model_offset_tangential": float(o[:, 1].mean()),
+                "left_mean_radial": float(left[:, 0].mean()), "left_std_radial": float(left[:, 0].std(correction=0)),
+                "left_std_tangential": float(left[:, 1].std(correction=0)),
+                "R_std_radial": math.sqrt(float(r[:, 0, 0].mean())), "R_std_tangential": math.sqrt(float(r[:, 1, 1].mean())),
+                "model_R_std_radial": math.sqrt(position_scale * float(r[:, 0, 0].mean())),
+                "model_R_std_tangential": math.sqrt(position_scale * float(r[:, 1, 1].mean())),
+            })
+        bins.append(row)
+    return {"model": repr(model), "position_scale": position_scale, "bins": bins}
