@@ -77,9 +77,9 @@ def run_ours(name: str, impl: str, n_tracks: int, dtype_name: str, repeats: int,
     del seq
     estimator = make_estimator(name, dtype, compile, native=impl == "native")
     if impl == "native":
-        from estimators import native
+        from estimators.ops import library
 
-        if not native.available():  # else the torch path would run and be reported as native
+        if not library.available():  # else the torch path would run and be reported as native
             raise SystemExit("the native kernel is unavailable here (see the warning above)")
     from estimators import rollout
 

@@ -3,7 +3,7 @@
 Measures sequences per second for T = 100 at batch 32 and 256, with one and with four real
 points per step, training (forward, the paper's loss, backward, Adam step) and inference
 (``torch.inference_mode``, the schema's full output including the implied covariances), both
-on the fused CPU kernels of :mod:`estimators.native` where they are built and on the torch
+on the fused CPU kernels of :mod:`estimators.ops` where they are built and on the torch
 path (``train_torch``, ``infer_torch``, the same weights), all in one run, and prints them
 beside the reference
 KalmanNet's numbers on this class of machine (docs/design.md, "Speed") as ratios. The network's
@@ -31,7 +31,8 @@ import time
 import torch
 from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 
-from estimators import KalmanNet, keys, native
+from estimators import KalmanNet, keys
+from estimators.ops import library
 from estimators.losses import distance_weighted_position_mse
 from estimators.testing import random_sequence
 
@@ -241,12 +242,12 @@ def main(argv=None) -> dict:
     rows = bench(args.batches, args.points, args.steps, args.min_seconds, not args.no_reference_style)
     result = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "native_kernel": native.available()},
+                    "torch": torch.__version__, "native_kernel": library.available()},
         "peak": peak, "results": rows,
     }
     print("\nmatmul 2048³: %.0f GFLOP/s; FC2-shaped product b32/b256: %.0f/%.0f GFLOP/s; native kernel: %s" % (
         peak["matmul_2048_gflops"], peak["fc2_shaped_b32_gflops"], peak["fc2_shaped_b256_gflops"],
-        "built" if native.available() else "unavailable (train and infer = torch path)"))
+        "built" if library.available() else "unavailable (train and infer = torch path)"))
     print("mode          batch  P  seq/s  quoted-ref  ratio (target)  ref-style-same-run  ratio  GFLOP/s  %peak")
     for r in rows:
         ref = r.get("reference_sequences_per_s")

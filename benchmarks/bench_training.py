@@ -5,8 +5,8 @@ IMM tuned by gradient descent: the DataModule's batches, the task's training ste
 only what the loss reads, the paper's loss, backward, clipping, Adam), under ``Trainer.fit``.
 Each estimator is timed on its fast path and on its torch reference path in the same run
 (KalmanNet: the training kernel vs ``native=False``; the KF and the IMM on the recursion operator
-with its adjoint, ``kalmanbench::imm_recursion``, where built, vs the step-by-step reference on
-unrolled entries), with the no-grad rollout of the same
+with its adjoint, ``kalmanbench::imm_recursion``, where built, vs the step-by-step torch
+reference), with the no-grad rollout of the same
 batches beside it, and the ratios are printed. Data: windows of the simulator's ``smoke``
 corpus converted in a temporary folder (T = 100, up to four points per step).
 

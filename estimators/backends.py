@@ -45,7 +45,7 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import Tensor
 
-from estimators import native
+from estimators.ops import library
 # The registry lives below this module and the operators' loader; its names are this module's too.
 from estimators.registry import _REGISTRY, implementation, implementation_class, register  # noqa: F401
 
@@ -68,7 +68,7 @@ def kernel_accepts(tensors: Sequence[Tensor]) -> bool:
         return False
     if any(isinstance(t, torch._subclasses.FakeTensor) for t in tensors) or torch.compiler.is_compiling():
         return False  # tracing takes the reference, which torch.compile and torch.export see through
-    return native.available()
+    return library.available()
 
 
 def native_serves(estimator, tensors: Sequence[Tensor], training: bool = False) -> bool:
@@ -140,7 +140,7 @@ def sequence_path(estimator, tensors: Sequence[Tensor], covariances: bool = True
     if whole_sequence_serves(estimator):
         # The operator: at most MAX_MODELS modes, no known input, and no gradient for dt (its
         # adjoint gives none for F, which depends on dt and fixed turn rates only).
-        operator = (estimator.native and len(getattr(estimator, "models", ((),))) <= native.MAX_MODELS
+        operator = (estimator.native and len(getattr(estimator, "models", ((),))) <= library.MAX_MODELS
                     and not getattr(estimator, "known_input", False) and kernel_accepts(tensors)
                     and not needs_gradient(tensors[3:4]))
         return RECURSION_OPERATOR if operator else RECURSION

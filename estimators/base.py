@@ -33,11 +33,11 @@ class Estimator(TensorDictModuleBase):
             prior (P0 = 1e4·I) meeting precise measurements (R ~ 1e-6) reaches for a step;
             the recomputed posterior is well conditioned again. Costs one 6x6 Cholesky per
             step when nothing fails.
-        compile: run :meth:`step` through ``torch.compile`` (fuses the unrolled small-matrix
+        compile: run :meth:`step` through ``torch.compile`` (fuses the small-matrix
             algebra; the first call of each shape compiles, which takes seconds). Falls back
             to eager, with a warning, where compilation fails. Applies where the native kernel
             does not (CUDA, training).
-        native: use the fused CPU kernel of :mod:`estimators.native` where it applies (CPU,
+        native: use the fused CPU kernel of :mod:`estimators.ops` where it applies (CPU,
             no gradient needed, a supported estimator); otherwise, and with ``native=False``,
             the torch step runs. Both give the same numbers up to rounding.
 
@@ -190,7 +190,7 @@ class Estimator(TensorDictModuleBase):
         return None
 
     def native_step(self, inputs: tuple, state: dict) -> dict | None:
-        """The step on the step kernel (``step_kernel``, :mod:`estimators.native`)."""
+        """The step on the step kernel (``step_kernel``, :mod:`estimators.ops`)."""
         return None
 
     def state_spec(self, batch_shape: Sequence[int], dtype, device) -> dict:

@@ -6,7 +6,7 @@ and a rollout calls it once per step. Here each step updates once, with its poin
 (:func:`~estimators.equations.fused_update`), ``F(dt)``, ``Q(dt)``, the start estimates and the
 fused measurements of every step are built once per sequence, and each point's innovation is
 computed after the recursion for all steps at once. The recursion runs either on the CPU
-operator of :mod:`estimators.native_recursion` (float64, its adjoint written by hand) or in
+operator of :mod:`estimators.ops.recursion` (float64, its adjoint written by hand) or in
 torch on ``[N, r, 6, 6]`` tensors (batched matmul, Cholesky, triangular solves: a few dozen
 operations a step whatever the batch; CUDA, no compiler, ``native=False``). The results
 equal the reference step's up to rounding (tested on every output and gradient).
@@ -22,10 +22,11 @@ import math
 import torch
 from torch import Tensor
 
-from estimators import keys, native_recursion
+from estimators import keys
+from estimators.ops import recursion as ops_recursion
 from estimators.equations import (Unfactorable, combine, fused_measurement, fused_update, initial_estimate, mix,
                                   mode_probabilities, predict)
-from estimators.native import all_known
+from estimators.ops.filters import all_known
 
 N_OBS = keys.MEASUREMENT_DIM
 LOG_2PI = math.log(2 * math.pi)
@@ -76,7 +77,7 @@ def run_imm(models, transition_matrix: Tensor, initial_probabilities: Tensor, z:
         initial_probabilities: ``[r]`` mode probabilities at a track's start.
         carry: the previous step's ``IMM_*`` state keys, ``[N, ...]``, or None.
         wanted: the outputs to return (default all).
-        native: run the recursion on its operator (:mod:`estimators.native_recursion`, float64
+        native: run the recursion on its operator (:mod:`estimators.ops.recursion`, float64
             on the CPU) instead of in torch.
 
     Returns:
@@ -150,7 +151,7 @@ def _run_recursion(models, transition_matrix, initial_probabilities, z, R, mask,
     inputs = (transition_matrix.to(dtype), initial_probabilities.to(dtype), fused_z.to(dtype), fused_R.to(dtype), any_point,
               is_init, init_state, init_cov, transition, process_noise, carry)
     if native:  # estimators.backends.sequence_path chose the operator
-        return native_recursion.recursion(*inputs), updates, z, R
+        return ops_recursion.recursion(*inputs), updates, z, R
     return recursion(*inputs, control=control), updates, z, R
 
 
@@ -158,7 +159,7 @@ def recursion(transition_matrix: Tensor, initial_probabilities: Tensor, z: Tenso
               init_state: Tensor, init_cov: Tensor, transition: Tensor, process_noise: Tensor,
               carry: tuple[Tensor, Tensor, Tensor] | None = None, control: Tensor | None = None) -> dict[str, Tensor]:
     """The IMM's recursion over whole sequences in torch (the reference of its operator,
-    :mod:`estimators.native_recursion`): per step, mixing, each mode's prediction, one update
+    :mod:`estimators.ops.recursion`): per step, mixing, each mode's prediction, one update
     with the fused measurement, the mode probabilities. With one mode (a Kalman filter) the
     mixing and the probabilities are the identity and are skipped.
 

@@ -13,7 +13,9 @@ import torch
 from torch import Tensor, nn
 from torchrl.data import Unbounded
 
-from estimators import backends, dense, keys, native
+from estimators import backends, dense, keys
+from estimators.ops import library
+from estimators.ops import filters
 from estimators import equations as eq
 from estimators.base import Estimator
 from estimators.equations import SigmaPoints
@@ -164,16 +166,16 @@ class IMM(Estimator):
         """The models the kernels also compute, and the tensors the step reads beyond its
         parameters; None where they do not compute this filter (another measurement model,
         unscented modes, more models than they hold)."""
-        if not self.fast_paths_apply() or len(self.models) > native.MAX_MODELS:
+        if not self.fast_paths_apply() or len(self.models) > library.MAX_MODELS:
             return None
         return [*self.models, self.measurement], [self.transition_logits, *(m.log_noise_std for m in self.models)]
 
     def native_step(self, inputs, state):
-        return native.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
+        return filters.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def native_sequence(self, inputs, carry, wanted=None):
-        return native.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
+        return filters.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
                                    wanted=wanted)
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from estimators import backends, dense, keys, native
+from estimators import backends, dense, keys
+from estimators.ops import filters
 from estimators import equations as eq
 from estimators.base import Estimator
 from estimators.equations import SigmaPoints, initial_estimate  # noqa: F401  (importable from here)
@@ -121,10 +122,10 @@ class KalmanFilter(Estimator):
         return ([self.motion, self.measurement], [self.motion.log_noise_std]) if self.fast_paths_apply() else None
 
     def native_step(self, inputs, state):
-        return native.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
+        return filters.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)
 
     def native_sequence(self, inputs, carry, wanted=None):
-        return native.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
+        return filters.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
                                    wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):

@@ -40,7 +40,8 @@ from torch.nn import functional as nnf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 
-from estimators import backends, keys, native_kalmannet
+from estimators import backends, keys
+from estimators.ops import kalmannet as ops_kalmannet
 from estimators.base import Estimator
 from estimators.equations import initial_estimate, select
 from estimators.gain_network import GainNetwork  # noqa: F401  (importable from here)
@@ -111,7 +112,7 @@ class KalmanNet(Estimator):
             clusters: every training loss of the study's default data was non-finite (126 of
             126 steps skipped, measured), so nothing was ever learned.
         validate: check each step's inputs.
-        native: on the CPU, run the recurrence on the fused kernels of :mod:`estimators.native`
+        native: on the CPU, run the recurrence on the fused kernels of :mod:`estimators.ops`
             (the same numbers up to rounding, several times faster): inference wherever no
             gradient is needed, and training of the network's weights through
             ``run_sequence(covariances=False)``; other devices, and gradients for anything else
@@ -220,7 +221,7 @@ class KalmanNet(Estimator):
         ``"residuals"``."""
         initial = (self.initial_hidden_q, self.initial_hidden_sigma, self.initial_hidden_s)
         inputs = (self.gain_network, initial, self.state_scale, z, updates, transition, is_init, init_state, state)
-        out = native_kalmannet.train_kalmannet(*inputs) if train else native_kalmannet.run_kalmannet(*inputs, R, init_cov)
+        out = ops_kalmannet.train_kalmannet(*inputs) if train else ops_kalmannet.run_kalmannet(*inputs, R, init_cov)
         out[keys.INNOVATION_MASK] = updates
         if R is not None:
             out[keys.KALMANNET_GAIN], out[keys.INNOVATION_RESIDUAL] = out.pop("gains"), out.pop("residuals")

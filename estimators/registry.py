@@ -9,7 +9,7 @@ oracle's known input) takes the reference, and a subclass whose override is equi
 with :func:`register`. Motion models are registered the same way (the kernels know three).
 
 This module imports nothing of the project's, so that the operators' loader
-(:mod:`estimators.native`, which reads a motion model's kernel code here) and
+(:mod:`estimators.ops.library`) and
 :mod:`estimators.backends` (which re-exports these names) both sit above it.
 """
 

@@ -108,7 +108,7 @@ def test_the_checker_finds_a_cycle():
 
 def test_the_checker_sees_every_project_module():
     graph = import_graph()
-    assert {"estimators.kalman", "estimators.native", "datamodules.clusters", "recipes.cli"} <= set(graph)
+    assert {"estimators.kalman", "estimators.ops.library", "datamodules.clusters", "recipes.cli"} <= set(graph)
     assert "estimators.keys" in graph["estimators.kalman"]  # `from estimators import keys`
     assert "recipes.study" in graph["recipes.cli"]  # a function-level import counts
 

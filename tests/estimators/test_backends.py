@@ -7,12 +7,13 @@ import pytest
 import torch
 
 from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter,
-                        UnscentedKalmanFilter, backends, dense, native, rollout)
+                        UnscentedKalmanFilter, backends, dense, rollout)
 from estimators.baseline import MeasurementBaseline
 from estimators.measurements import RadarDetection
+from estimators.ops import library
 from estimators.testing import random_radar_sequence, random_sequence
 
-KERNELS = native.available()
+KERNELS = library.available()
 
 
 def _learnable_kf():
@@ -47,13 +48,13 @@ def test_sequence_path_is_what_the_class_declares(name, make, training, with_ker
     with torch.set_grad_enabled(training):
         assert backends.sequence_path(estimator, tensors, covariances=not training) == (
             with_kernels if KERNELS else without_kernels)
-        monkeypatch.setattr(native, "available", lambda: False)
+        monkeypatch.setattr(library, "available", lambda: False)
         assert backends.sequence_path(estimator, tensors, covariances=not training) == without_kernels
 
 
 def test_the_chosen_path_is_the_one_that_runs(monkeypatch):
     # No kernels: the torch recursion runs (not the steps); a custom step: the steps run.
-    monkeypatch.setattr(native, "available", lambda: False)
+    monkeypatch.setattr(library, "available", lambda: False)
     calls = []
     real = dense.recursion
     monkeypatch.setattr(dense, "recursion", lambda *a, **k: calls.append("recursion") or real(*a, **k))

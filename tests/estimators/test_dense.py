@@ -1,5 +1,5 @@
 """The whole-sequence forms equal the reference step on every output and gradient: on the CPU
-the recursion operator (:mod:`estimators.native_recursion`, the KF as one mode), elsewhere (and
+the recursion operator (:mod:`estimators.ops.recursion`, the KF as one mode), elsewhere (and
 with ``native=False``) the torch recursion of :mod:`estimators.dense` (the KF as one mode too)."""
 
 from __future__ import annotations

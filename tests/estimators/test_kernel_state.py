@@ -6,7 +6,7 @@ a byte it did not write then returns whatever an earlier call of another dtype, 
 count left there: KalmanNet's float32 gradients went non-finite after a float64 call on CPUs
 without AVX-512 (the tape was padded to AVX-512's width, wider than the blocks that write it).
 Here every operator runs in one process after calls of the other dtype and of other shapes,
-with the kernels' memory poisoned (``native.poison_memory``: every uninitialised byte NaN), and
+with the kernels' memory poisoned (``library.poison_memory``: every uninitialised byte NaN), and
 each result is compared with the torch reference.
 
 float32 results are held to the float32 torch path's own accuracy against float64
@@ -17,11 +17,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, keys, native, rollout
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, keys, rollout
+from estimators.ops import library
 from estimators.losses import distance_weighted_position_mse
 from estimators.testing import assert_as_accurate_as, random_sequence
 
-pytestmark = pytest.mark.skipif(native.compiler() is None or not native.available(), reason="no C++ compiler here")
+pytestmark = pytest.mark.skipif(library.compiler() is None or not library.available(), reason="no C++ compiler here")
 
 # (dtype, tracks, steps, points): the dtype alternates and the track count crosses SIMD block
 # (4 to 16 lanes) and sequence tile (256 tracks) boundaries, so each call meets pooled memory
@@ -32,9 +33,9 @@ CALLS = [(torch.float64, 8, 10, 3), (torch.float32, 8, 10, 3), (torch.float64, 3
 
 @pytest.fixture(autouse=True)
 def poisoned():
-    previous = native.poison_memory(True)
+    previous = library.poison_memory(True)
     yield
-    native.poison_memory(previous)
+    library.poison_memory(previous)
 
 
 def _sequence(dtype, n, steps, points, seed):

@@ -1,4 +1,4 @@
-"""The fused CPU kernel (estimators.native) against the torch reference, and when it runs."""
+"""The fused CPU kernel (estimators.ops) against the torch reference, and when it runs."""
 
 import warnings
 
@@ -8,10 +8,11 @@ from tensordict import TensorDict
 
 from estimators import (
     IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, Estimator, KalmanFilter, KalmanNet, MotionModel, OracleFilter,
-    backends, keys,
-    native, native_kalmannet, rollout,
+    backends, keys, rollout,
 )
 from estimators.equations import is_positive_definite
+from estimators.ops import filters, library
+from estimators.ops import kalmannet as ops_kalmannet
 from estimators.testing import assert_as_accurate_as, random_sequence
 
 ESTIMATORS = {
@@ -26,12 +27,12 @@ ESTIMATORS = {
 
 
 # Without a C++ compiler there is no kernel and the torch path serves (with a warning).
-pytestmark = pytest.mark.skipif(native.compiler() is None, reason="no C++ compiler here")
+pytestmark = pytest.mark.skipif(library.compiler() is None, reason="no C++ compiler here")
 
 
 def test_kernel_builds_here():
     """Where there is a compiler, a build failure must show up, not pass as the torch path."""
-    assert native.available()
+    assert library.available()
 
 
 def _sequence(dtype):
@@ -66,7 +67,7 @@ def _assert_same_outputs(fused, reference, truth):
             assert torch.equal(fused[key], reference[key]), key
 
 
-def _count_calls(monkeypatch, name: str, module=native, calls=None, steps=lambda *args: 1) -> list:
+def _count_calls(monkeypatch, name: str, module=filters, calls=None, steps=lambda *args: 1) -> list:
     """Records ``steps(*args)`` entries per call of ``module.name``."""
     calls = [] if calls is None else calls
     original = getattr(module, name)
@@ -88,7 +89,7 @@ def spy(monkeypatch):
 
 @pytest.fixture
 def kalmannet_spy(monkeypatch):
-    return _count_calls(monkeypatch, "run_kalmannet", native_kalmannet)
+    return _count_calls(monkeypatch, "run_kalmannet", ops_kalmannet)
 
 
 def test_gradients_take_the_torch_path(spy):
@@ -171,7 +172,7 @@ def test_float32_fallback_repairs_what_float32_cannot_represent():
 
     def step(fallback, dtype=torch.float32):
         cast = lambda t: t.to(dtype) if t.is_floating_point() else t
-        return native.run_step([ConstantAcceleration()], *map(cast, inputs), 9.0, fallback,
+        return filters.run_step([ConstantAcceleration()], *map(cast, inputs), 9.0, fallback,
                                {k: cast(v) for k, v in previous.items()})
 
     broken = ~is_positive_definite(step(fallback=False)[keys.POSTERIOR_COVARIANCE])
@@ -185,12 +186,12 @@ def test_float32_fallback_repairs_what_float32_cannot_represent():
 def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy):
     broken = tmp_path / "filters.cpp"
     broken.write_text("this is not C++\n")
-    monkeypatch.setattr(native, "SOURCES", (broken, *native.SOURCES[1:]))
+    monkeypatch.setattr(library, "SOURCES", (broken, *library.SOURCES[1:]))
     monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path / "cache"))
-    native._loaded.cache_clear()
+    library._loaded.cache_clear()
     try:
         with pytest.warns(UserWarning, match="native kernels unavailable"):
-            assert not native.available()
+            assert not library.available()
         seq = random_sequence(batch=2, steps=3, n_points=2, dtype=torch.float64)
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -201,18 +202,18 @@ def test_a_failed_build_warns_and_the_torch_path_runs(tmp_path, monkeypatch, spy
         torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
         assert not list((tmp_path / "cache").glob("*.tmp")), "a failed build left a partial file"
     finally:
-        native._loaded.cache_clear()
+        library._loaded.cache_clear()
 
 
 def test_switched_off_by_environment(monkeypatch):
     monkeypatch.setenv("KALMANBENCH_NATIVE", "0")
-    native._loaded.cache_clear()
+    library._loaded.cache_clear()
     try:
-        assert not native.available()
+        assert not library.available()
     finally:
         monkeypatch.delenv("KALMANBENCH_NATIVE")
-        native._loaded.cache_clear()
-    assert native.available()
+        library._loaded.cache_clear()
+    assert library.available()
 
 
 def test_one_step_forward_matches_with_state_in_the_tensordict():
@@ -322,7 +323,7 @@ def _training_gradients(model, seq):
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried-state"])
 def test_kalmannet_training_kernel_gradients_equal_autograd(carried, monkeypatch):
     """float64, 2-D batch, 3 points with masked ones, missed steps, resets, units other than SI."""
-    calls = _count_calls(monkeypatch, "train_kalmannet", native_kalmannet)
+    calls = _count_calls(monkeypatch, "train_kalmannet", ops_kalmannet)
     seq = _sequence(torch.float64)
     state = None
     if carried:
@@ -356,7 +357,7 @@ def test_kalmannet_training_kernel_float32_is_as_accurate_as_autograd():
 
 
 def test_kalmannet_training_kernel_only_where_only_weights_need_gradients(monkeypatch):
-    calls = _count_calls(monkeypatch, "train_kalmannet", native_kalmannet)
+    calls = _count_calls(monkeypatch, "train_kalmannet", ops_kalmannet)
     seq = random_sequence(batch=3, steps=5, n_points=2)
     KalmanNet().run_sequence(seq)  # covariance outputs wanted: the torch path
     needs_grad = seq.clone()

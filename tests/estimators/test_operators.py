@@ -7,11 +7,14 @@ import warnings
 import pytest
 import torch
 
-from estimators import IMM, KalmanFilter, KalmanNet, keys, native, native_kalmannet, rollout
+from estimators import IMM, KalmanFilter, KalmanNet, keys, rollout
+from estimators.ops import library
+from estimators.ops import filters
+from estimators.ops import kalmannet as ops_kalmannet
 from estimators.testing import random_sequence
 
-pytestmark = pytest.mark.skipif(native.compiler() is None or not native.available(), reason="no C++ compiler here")
-ops = torch.ops.kalmanbench  # loaded by native.available()
+pytestmark = pytest.mark.skipif(library.compiler() is None or not library.available(), reason="no C++ compiler here")
+ops = torch.ops.kalmanbench  # loaded by library.available()
 
 
 def _step_arguments(imm: bool, dtype=torch.float64, n=5, points=2, carried=True, seed=1):
@@ -36,9 +39,9 @@ def _kalmannet_arguments(train: bool, carried: bool, dtype=torch.float64, n=3, s
     seq = random_sequence(batch=n, steps=steps, n_points=points, dtype=dtype, seed=2)
     z, mask, is_init = seq[keys.MEASUREMENT_Z], seq[keys.MEASUREMENT_MASK], seq[keys.IS_INIT][..., 0]
     transition = knet.motion.transition(seq[keys.DT])
-    state = {k: torch.randn(n, d, dtype=dtype) for k, d in native_kalmannet.KALMANNET_STATE.items()} if carried else {}
+    state = {k: torch.randn(n, d, dtype=dtype) for k, d in ops_kalmannet.KALMANNET_STATE.items()} if carried else {}
     initial = (knet.initial_hidden_q, knet.initial_hidden_sigma, knet.initial_hidden_s)
-    args = native_kalmannet._sequence_inputs(knet.gain_network, initial, knet.state_scale, z, mask, transition, is_init,
+    args = ops_kalmannet._sequence_inputs(knet.gain_network, initial, knet.state_scale, z, mask, transition, is_init,
                                              z.new_zeros(n, steps, 6), state, detach=not train)
     if not train:
         args += [seq[keys.MEASUREMENT_R].contiguous(), torch.eye(6, dtype=dtype).expand(n, steps, 6, 6).contiguous()]
@@ -97,7 +100,7 @@ def test_large_outputs_reuse_freed_memory_and_never_share_a_live_one(call, track
         return {(s.data_ptr(), s.nbytes()) for s in storages if s.nbytes() >= 2 << 20}
 
     with torch.no_grad():
-        native.release_memory()
+        library.release_memory()
         first = run(kf, seq)
         expected = first.clone()
         torch.testing.assert_close(first, run(KalmanFilter(native=False), seq), rtol=1e-9, atol=1e-9)
@@ -111,7 +114,7 @@ def test_large_outputs_reuse_freed_memory_and_never_share_a_live_one(call, track
         third = run(kf, seq)
         assert pooled(third) == memory
         assert (third == expected).all()
-        native.release_memory()
+        library.release_memory()
 
 
 @pytest.mark.parametrize("carried", [False, True], ids=["fresh", "carried"])
@@ -175,17 +178,17 @@ def test_kalmannet_checks_weights_and_state_at_the_boundary():
 def test_a_failed_build_warns_leaves_no_stale_lock_and_the_torch_path_runs(tmp_path, monkeypatch, capfd):
     broken = tmp_path / "filters.cpp"
     broken.write_text("this is not C++\n")
-    sources = list(native.SOURCES)
+    sources = list(library.SOURCES)
     sources[[s.name for s in sources].index("filters.cpp")] = broken
-    monkeypatch.setattr(native, "SOURCES", tuple(sources))
+    monkeypatch.setattr(library, "SOURCES", tuple(sources))
     monkeypatch.setenv("KALMANBENCH_CACHE", str(tmp_path / "cache"))
-    _, build_directory, _ = native.build_target()
+    _, build_directory, _ = library.build_target()
     build_directory.mkdir(parents=True)
     (build_directory / "lock").write_text("")  # what a killed build leaves: torch would wait on it forever
-    native._loaded.cache_clear()
+    library._loaded.cache_clear()
     try:
         with pytest.warns(UserWarning, match="native kernels unavailable.*filters.cpp"):
-            assert not native.available()
+            assert not library.available()
         assert "building the native kernels" in capfd.readouterr().err  # the one-line notice
         assert not (build_directory / "lock").exists() and not (build_directory / "built").exists()
         seq = random_sequence(batch=2, steps=3, n_points=2, dtype=torch.float64)
@@ -197,16 +200,16 @@ def test_a_failed_build_warns_leaves_no_stale_lock_and_the_torch_path_runs(tmp_p
         torch.testing.assert_close(out[keys.POSTERIOR_STATE], reference[keys.POSTERIOR_STATE], rtol=1e-10, atol=1e-10)
     finally:
         monkeypatch.undo()
-        native._loaded.cache_clear()
-    assert native.available()
+        library._loaded.cache_clear()
+    assert library.available()
 
 
 def test_no_ctypes_in_the_package():
     import estimators
 
-    for path in (native.KERNELS.parent).glob("*.py"):
+    for path in (library.KERNELS.parent).glob("*.py"):
         assert "ctypes" not in path.read_text(), f"{path.name} still binds with ctypes"
-    assert estimators.native.SOURCES[0].name == "ops.cpp"
+    assert estimators.ops.library.SOURCES[0].name == "ops.cpp"
 
 
 CROSS = shutil.which("aarch64-linux-gnu-g++")
@@ -215,10 +218,10 @@ CROSS = shutil.which("aarch64-linux-gnu-g++")
 @pytest.mark.skipif(CROSS is None, reason="no aarch64 cross compiler (apt-get install g++-aarch64-linux-gnu)")
 @pytest.mark.parametrize("source", ["filters.cpp", "recursion.cpp", "kalmannet.cpp", "kalmannet_backward.cpp"])
 def test_kernels_cross_compile_for_aarch64(source, tmp_path):
-    """The SIMD code is portable: it compiles for aarch64 (NEON) with the flags native.py would
+    """The SIMD code is portable: it compiles for aarch64 (NEON) with the flags ops/library.py would
     use there. ops.cpp holds no SIMD code (only torch's API and the checks)."""
-    flags = [*native.FLAGS, "-O1", "-mcpu=generic", "-std=c++17", "-fPIC", "-c"]  # -O1: code generation, in a second
-    result = subprocess.run([CROSS, *flags, str(native.KERNELS / source), "-o", str(tmp_path / "kernel.o")],
+    flags = [*library.FLAGS, "-O1", "-mcpu=generic", "-std=c++17", "-fPIC", "-c"]  # -O1: code generation, in a second
+    result = subprocess.run([CROSS, *flags, str(library.KERNELS / source), "-o", str(tmp_path / "kernel.o")],
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-3000:]
     machine = subprocess.run(["file", str(tmp_path / "kernel.o")], capture_output=True, text=True).stdout if shutil.which("file") else ""
@@ -227,15 +230,15 @@ def test_kernels_cross_compile_for_aarch64(source, tmp_path):
 
 def test_machine_flags_are_per_platform(monkeypatch):
     monkeypatch.delenv("KALMANBENCH_MARCH", raising=False)
-    assert native.machine_flags("x86_64") == ["-march=native"]
-    assert native.machine_flags("aarch64") == native.machine_flags("arm64") == ["-mcpu=native"]
-    assert native.machine_flags("riscv64") == []
+    assert library.machine_flags("x86_64") == ["-march=native"]
+    assert library.machine_flags("aarch64") == library.machine_flags("arm64") == ["-mcpu=native"]
+    assert library.machine_flags("riscv64") == []
     # A named instruction set instead of the CPU's own (CI's narrower SIMD level), in another cached library.
-    default_name = native.build_target()[0]
+    default_name = library.build_target()[0]
     monkeypatch.setenv("KALMANBENCH_MARCH", "x86-64-v3")
-    assert native.machine_flags("x86_64") == ["-march=x86-64-v3"]
-    assert native.machine_flags("aarch64") == ["-mcpu=x86-64-v3"]
-    assert native.build_target()[0] != default_name
+    assert library.machine_flags("x86_64") == ["-march=x86-64-v3"]
+    assert library.machine_flags("aarch64") == ["-mcpu=x86-64-v3"]
+    assert library.build_target()[0] != default_name
 
 
 def test_kernels_run_on_torchs_threads():
@@ -267,7 +270,7 @@ def test_kernel_threads_come_from_torch(monkeypatch):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-@pytest.mark.slow  # inductor compiles the unrolled step's thousands of operations: 35-75 s cold
+@pytest.mark.slow  # inductor compiles the torch step: 20-30 s cold
 @pytest.mark.parametrize("make", [lambda **kw: KalmanFilter(**kw).double(), lambda **kw: IMM(**kw).double()], ids=["kf", "imm"])
 def test_estimators_run_under_torch_compile_and_equal_eager(make):
     """compile=True traces the reference (the kernels step aside while compiling)."""
@@ -287,7 +290,7 @@ def test_concurrent_first_builds_build_once(tmp_path):
     import sys
 
     env = {**os.environ, "KALMANBENCH_CACHE": str(tmp_path / "cache")}
-    code = "from estimators import native; import sys; sys.exit(0 if native.available() else 1)"
+    code = "from estimators.ops import library; import sys; sys.exit(0 if library.available() else 1)"
     workers = [subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     errors = [worker.communicate(timeout=600)[1] for worker in workers]
     assert [worker.returncode for worker in workers] == [0, 0], errors

@@ -7,13 +7,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, native
-from estimators import native_recursion, rollout
+from estimators import IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, dense, keys, rollout
+from estimators.ops import library
+from estimators.ops import recursion as ops_recursion
 from estimators.equations import Unfactorable, fused_measurement
 from estimators.equations import initial_estimate
 from estimators.testing import random_sequence
 
-pytestmark = pytest.mark.skipif(native.compiler() is None or not native.available(), reason="no C++ compiler here")
+pytestmark = pytest.mark.skipif(library.compiler() is None or not library.available(), reason="no C++ compiler here")
 f64 = torch.float64
 
 
@@ -64,7 +65,7 @@ def _arguments(r: int, leaves: dict, mask, dt, is_init) -> tuple:
 
 
 def _recursion(native_path: bool, r: int, leaves: dict, mask, dt, is_init) -> dict:
-    run = native_recursion.recursion if native_path else dense.recursion
+    run = ops_recursion.recursion if native_path else dense.recursion
     return run(*_arguments(r, leaves, mask, dt, is_init))
 
 
@@ -147,7 +148,7 @@ def test_operator_checks_its_arguments_and_reports_unfactorable_updates():
         op(*good.values(), torch.full((n, 2), 0.5, dtype=f64), None, None)
     negative = {**good, "R": -10 * good["R"]}  # S = P + R not positive definite
     with pytest.raises(Unfactorable):
-        native_recursion.recursion(*negative.values())
+        ops_recursion.recursion(*negative.values())
 
 
 def _imm(native_flag=True) -> IMM:
@@ -161,8 +162,8 @@ def _imm(native_flag=True) -> IMM:
 def test_training_on_the_cpu_takes_the_operator_and_native_false_the_torch_path(make, monkeypatch):
     seq = random_sequence(batch=3, steps=8, n_points=2, dtype=f64, seed=9)
     calls = []
-    real = native_recursion.recursion
-    monkeypatch.setattr(native_recursion, "recursion", lambda *a: calls.append(1) or real(*a))
+    real = ops_recursion.recursion
+    monkeypatch.setattr(ops_recursion, "recursion", lambda *a: calls.append(1) or real(*a))
     on_operator = rollout(make(True), seq, out_keys=[keys.POSTERIOR_STATE])
     assert calls
     calls.clear()

@@ -11,16 +11,19 @@ state. The tests compare every output and every gradient with the torch recursio
 ``torch.library.opcheck`` checks the operator.
 
 Example:
-    >>> from estimators import native_recursion
-    >>> native_recursion.OUTPUTS[:3]
+    >>> from estimators.ops import recursion as ops_recursion
+    >>> ops_recursion.OUTPUTS[:3]
     ('c_bar', 'prior_states', 'prior_covs')
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 from torch import Tensor
 
+from estimators.ops import library
 from estimators.equations import Unfactorable
 
 # The operator's outputs, in order, as estimators.dense names the recursion's stacked values.
@@ -63,9 +66,10 @@ def _backward(ctx, grads):
             *(g_carry if ctx.has_carry else [None] * 3))
 
 
+@lru_cache(maxsize=1)  # once per process
 def register() -> None:
     """The operators' fake implementations and the forward's autograd formula (called by
-    :mod:`estimators.native` once the library is loaded)."""
+    :mod:`estimators.ops` once the library is loaded)."""
 
     @torch.library.register_fake("kalmanbench::imm_recursion")
     def _(transition_matrix, initial_probabilities, z, R, valid, is_init, init_state, init_cov, F, Q, carry_prob,
@@ -81,3 +85,6 @@ def register() -> None:
         return out + ([] if carry_prob is None else [torch.empty_like(t) for t in (carry_prob, carry_state, carry_cov)])
 
     torch.library.register_autograd("kalmanbench::imm_recursion", _backward, setup_context=_setup_context)
+
+
+library.on_load(register)

@@ -1,7 +1,7 @@
 """KalmanNet's CPU kernels (``estimators/kernels/kalmannet*.cpp``): inference and training.
 
 Registered as operators by ``ops.cpp`` and built with the filters' kernels by
-:mod:`estimators.native` (same conditions, same switches). :func:`run_kalmannet` runs
+:mod:`estimators.ops` (same conditions, same switches). :func:`run_kalmannet` runs
 KalmanNet's whole recurrence over ``[N, T]`` sequences (``kalmanbench::kalmannet``),
 optionally with the covariances its gains imply; :func:`train_kalmannet` is the same forward
 (``kalmanbench::kalmannet_train``, which also records a training tape) with its autograd
@@ -11,16 +11,19 @@ them and its torch path; the tests compare every output and every gradient with 
 path, and ``torch.library.opcheck`` checks the operators.
 
 Example:
-    >>> from estimators import native_kalmannet
-    >>> len(native_kalmannet.KALMANNET_STATE)
+    >>> from estimators.ops import kalmannet as ops_kalmannet
+    >>> len(ops_kalmannet.KALMANNET_STATE)
     8
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 from torch import Tensor
 
+from estimators.ops import library
 from estimators import keys
 
 # The gain network's weights in the operators' order (enum KbWeight in kernels.h): (module
@@ -154,9 +157,10 @@ def _backward(ctx, grads):
     return list(weight_grads), None, None, None, None, None, None, None, None, None, state_grads
 
 
+@lru_cache(maxsize=1)  # once per process
 def register() -> None:
     """The fake implementations of the KalmanNet operators and the training operator's
-    autograd formula (called by :mod:`estimators.native` once the library is loaded)."""
+    autograd formula (called by :mod:`estimators.ops` once the library is loaded)."""
 
     def outputs(z, covariances: bool) -> list[Tensor]:
         n, steps, points = z.shape[:3]
@@ -182,3 +186,6 @@ def register() -> None:
         return [torch.empty_like(w) for w in weights]
 
     torch.library.register_autograd("kalmanbench::kalmannet_train", _backward, setup_context=_setup_context)
+
+
+library.on_load(register)
