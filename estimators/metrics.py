@@ -38,6 +38,7 @@ from torchmetrics import Metric
 
 from estimators import keys
 from estimators.equations import fused_measurement
+from estimators.measurements import PositionVelocity
 
 WHITENESS_LAGS = 10  # the innovation autocorrelation's lags, in steps
 QUANTITIES = {"position": keys.POSITION, "velocity": keys.VELOCITY, "acceleration": keys.ACCELERATION}
@@ -104,6 +105,9 @@ class EstimationMetrics(Metric):
         probability: coverage of the χ² consistency interval (default 0.95).
         keep_traces: keep per-step traces (position/velocity squared error, NEES, NIS,
             log covariance volume); they are concatenated across processes.
+        measurement: the estimator's 4-D measurement model where it is not the default
+            ``(x, y, vx, vy)`` (e.g. ``VisibleFace``): the step's NIS is then taken against
+            ``h`` of the prior, linearised there.
 
     Example:
         >>> from estimators import KalmanFilter, rollout
@@ -117,10 +121,12 @@ class EstimationMetrics(Metric):
 
     full_state_update = False
 
-    def __init__(self, probability: float = 0.95, keep_traces: bool = False, **kwargs) -> None:
+    def __init__(self, probability: float = 0.95, keep_traces: bool = False, measurement=None, **kwargs) -> None:
         super().__init__(**kwargs)
         self.probability = probability
         self.keep_traces = keep_traces
+        # A 4-D model other than (x, y, vx, vy) (VisibleFace): the step's NIS is linearised at the prior.
+        self.measurement = None if measurement is None or type(measurement) is PositionVelocity else measurement
         # NEES and NIS are both on the 4-D position+velocity block: one interval serves both.
         self.interval = chi2_interval(4, probability)
         self.intervals = {dof: chi2_interval(dof, probability) for dof in (1, 2, 3, 4)}
@@ -206,7 +212,7 @@ class EstimationMetrics(Metric):
             whitened, _, _ = whiten(residual, torch.where(updated[..., None, None], innovation_cov, eye))
             white = whitened.gather(-2, first[..., None].expand(*first.shape, n)).squeeze(-2)
         elif td.get(keys.MEASUREMENT_Z, None) is not None and td.get(keys.PRIOR_STATE, None) is not None:
-            nis, nis_ok, dof, white = step_nis(td, updated)
+            nis, nis_ok, dof, white = step_nis(td, updated, self.measurement)
         else:
             nis = dof = torch.zeros(batch, dtype=f64, device=td.device)
             nis_ok = torch.zeros(batch, dtype=torch.bool, device=td.device)
@@ -313,8 +319,11 @@ class EstimationMetrics(Metric):
         }
 
 
-def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Per-step NIS of the updated points fused (:func:`fused_measurement`) against the prior.
+def step_nis(td: TensorDictBase, updated: Tensor, measurement=None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-step NIS of the updated points fused (:func:`fused_measurement`) against the prior:
+    ``ν = z̄ − H x⁻``, ``S = H P⁻ Hᵀ + R̄`` with ``H = [I₄ 0]``, or with a 4-D ``measurement``
+    model ``ν = z̄ − h(x⁻)`` and ``H`` its Jacobian at the prior (its context from the step's
+    first point).
 
     Returns ``(nis, ok, dof, whitened)``, each ``[*B]`` but ``whitened [*B, 4]`` (``L⁻¹ ν``,
     ``S = L Lᵀ``): ``ok`` where the prior's observed block and ``S`` are known and positive
@@ -323,12 +332,21 @@ def step_nis(td: TensorDictBase, updated: Tensor) -> tuple[Tensor, Tensor, Tenso
     f64 = torch.float64
     z, R = td.get(keys.MEASUREMENT_Z).to(f64), td.get(keys.MEASUREMENT_R).to(f64)
     fused_z, fused_R, _ = fused_measurement(z, R, updated)
-    prior_state = td.get(keys.PRIOR_STATE).to(f64)[..., keys.OBSERVED]
-    prior_cov = td.get(keys.PRIOR_COVARIANCE).to(f64)[..., keys.OBSERVED, keys.OBSERVED]
-    finite = torch.isfinite(prior_cov).all((-1, -2)) & torch.isfinite(prior_state).all(-1)
+    if measurement is None:
+        predicted = td.get(keys.PRIOR_STATE).to(f64)[..., keys.OBSERVED]
+        prior_cov = td.get(keys.PRIOR_COVARIANCE).to(f64)[..., keys.OBSERVED, keys.OBSERVED]
+    else:
+        state, covariance = td.get(keys.PRIOR_STATE).to(f64), td.get(keys.PRIOR_COVARIANCE).to(f64)
+        context = {k: td.get(k)[..., 0, :].to(f64) for k in measurement.context_keys}
+        safe = torch.nan_to_num(state)
+        predicted, H = measurement.h(safe, context), measurement.jacobian(safe, context)
+        prior_cov = H @ torch.nan_to_num(covariance) @ H.mT
+        prior_cov = torch.where(torch.isfinite(covariance).all((-1, -2))[..., None, None], prior_cov, float("nan"))
+        predicted = torch.where(torch.isfinite(state).all(-1, keepdim=True), predicted, float("nan"))
+    finite = torch.isfinite(prior_cov).all((-1, -2)) & torch.isfinite(predicted).all(-1)
     eye = torch.eye(4, dtype=f64, device=z.device)
     innovation_cov = torch.where(finite[..., None, None], prior_cov + fused_R, eye)
-    whitened, _, positive = whiten(torch.nan_to_num(fused_z - prior_state), innovation_cov)
+    whitened, _, positive = whiten(torch.nan_to_num(fused_z - predicted), innovation_cov)
     nis = whitened.square().sum(-1)
     rank = td.get(keys.MEASUREMENT_VELOCITY_RANK, None)
     dof = torch.full_like(nis, 4.0) if rank is None else 2.0 + rank.to(f64).clamp(0, 2)

@@ -368,7 +368,8 @@ def evaluate_sets(estimator: torch.nn.Module, sets: list[tuple[Hashable, Evaluat
     from recipes.report import scene_traces, step_arrays
 
     keep = set(keep_traces)
-    metrics = {key: EstimationMetrics(keep_traces=key in keep) for key, _ in sets}
+    model = getattr(estimator, "measurement", None) if measurement == "cartesian" else None  # the step NIS's h
+    metrics = {key: EstimationMetrics(keep_traces=key in keep, measurement=model) for key, _ in sets}
     parts: dict[Hashable, list] = {key: [] for key, _ in sets if key in keep}
 
     def roll(batch: TensorDictBase, owners: list[tuple[Hashable, object]]) -> None:

@@ -179,3 +179,21 @@ def test_the_visible_face_model_removes_most_of_the_bias_of_another_scattering_l
     assert centre > 0.5, centre  # the case is real: most of a metre towards the radar
     print(f"bias along the line of sight: centre-point {centre:.3f} m, visible face {face:.3f} m")
     assert face <= 0.3 * centre, (face, centre)
+
+
+def test_the_step_nis_of_a_visible_face_filter_is_taken_against_its_h():
+    """On data drawn from the model, the metrics' per-step NIS (told the model) is about its 4
+    dof; taken against the centre (H = [I 0], the default) it is not."""
+    from estimators.metrics import EstimationMetrics
+
+    model = VisibleFace(length=4.5, width=1.8)
+    seq, g = _sequence(600, 40, seed=4)
+    R = seq[keys.MEASUREMENT_R]
+    noise = (torch.linalg.cholesky(R) @ torch.randn(*R.shape[:-1], 1, generator=g, dtype=f64))[..., 0]
+    seq[keys.MEASUREMENT_Z] = model.h(seq[keys.TARGET_STATE][..., None, :], {SENSOR: seq[SENSOR]}) + noise
+    out = rollout(_filter(model), seq).update(seq)
+    told, default = EstimationMetrics(measurement=model), EstimationMetrics()
+    told.update(out[:, 10:])
+    default.update(out[:, 10:])
+    assert 3.6 <= told.compute()["nis_mean"] <= 4.4, told.compute()["nis_mean"]
+    assert default.compute()["nis_mean"] > 2 * told.compute()["nis_mean"]
