@@ -161,8 +161,9 @@ class Estimator(TensorDictModuleBase):
         return inputs, carry, {k: flat(sequence.get(k)) for k in self.extra_in_keys}
 
     def _native_sequence(self, sequence: TensorDictBase, state: TensorDictBase | None, wanted: list) -> dict | None:
-        """The no-gradient sequence on the fused kernels, in plain tensors (no tensordict per
-        step): :meth:`native_sequence` decides whether it applies. None where it does not."""
+        """The no-gradient sequence on the sequence kernel (where
+        :func:`~estimators.backends.sequence_path` chose it), in plain tensors; None where
+        :meth:`native_sequence` gives nothing."""
         inputs, carry, _ = self._flat_sequence(sequence, state)
         out = self.native_sequence(tuple(inputs), carry, wanted)
         if out is None:
