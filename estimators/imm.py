@@ -154,8 +154,8 @@ class IMM(Estimator):
         return (c_bar, *eq.predict(mixed_states, mixed_covs, transition, process_noise))
 
     def fast_paths_apply(self) -> bool:
-        """Whether the kernels and the dense path compute this filter's update: the default
-        measurement model, linear updates."""
+        """Whether the kernels and the whole-sequence form compute this filter's update: the
+        default measurement model, linear updates."""
         return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
 
     # What runs it (estimators.backends decides): the step and sequence kernels, the
@@ -172,12 +172,12 @@ class IMM(Estimator):
 
     def native_step(self, inputs, state):
         return filters.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,
-                               transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
+                                transition=self.transition_matrix, initial_probabilities=self.initial_probabilities)
 
     def native_sequence(self, inputs, carry, wanted=None):
         return filters.run_sequence(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
-                                   transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
-                                   wanted=wanted)
+                                    transition=self.transition_matrix, initial_probabilities=self.initial_probabilities,
+                                    wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):
         return dense.run_imm(list(self.models), self.transition_matrix, self.initial_probabilities, z, R, mask, dt,
@@ -233,6 +233,6 @@ class IMM(Estimator):
         }
 
 
-# The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
+# The kernel (estimators/kernels/filters.cpp) and the whole-sequence form (estimators/dense.py) compute these equations.
 backends.register(IMM, ("step", "mix_and_predict"))
 IMM.whole_sequence_class = IMM

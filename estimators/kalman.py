@@ -99,8 +99,8 @@ class KalmanFilter(Estimator):
     sigma_points: SigmaPoints | None = None
 
     def fast_paths_apply(self) -> bool:
-        """Whether the kernels and the dense path compute this filter's update: the default
-        measurement model, linear update."""
+        """Whether the kernels and the whole-sequence form compute this filter's update: the
+        default measurement model, linear updates."""
         return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
 
     def initial_moments(self, z, R, mask, state: dict, context: dict) -> tuple[Tensor, Tensor, Tensor]:
@@ -126,7 +126,7 @@ class KalmanFilter(Estimator):
 
     def native_sequence(self, inputs, carry, wanted=None):
         return filters.run_sequence([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, carry,
-                                   wanted=wanted)
+                                    wanted=wanted)
 
     def differentiable_sequence(self, z, R, mask, dt, is_init, carry, wanted=None, extras=None, operator=False):
         return dense.run_kf(self.motion, z, R, mask, dt, is_init, self.initial_acceleration_std**2, carry, wanted,
@@ -195,6 +195,6 @@ class UnscentedKalmanFilter(KalmanFilter):
         return repr(self.sigma_points)
 
 
-# The kernel (estimators/kernels/filters.cpp) and the dense path compute these equations.
+# The kernel (estimators/kernels/filters.cpp) and the whole-sequence form (estimators/dense.py) compute these equations.
 backends.register(KalmanFilter, ("step", "initial_moments", "predicted_moments"))
 KalmanFilter.whole_sequence_class = KalmanFilter

@@ -106,7 +106,7 @@ class _ObservedStates(MeasurementModel):
 class PositionVelocity(_ObservedStates):
     """``z = (x, y, vx, vy)``: ``H = [I₄ 0]``, the schema's default measurement.
 
-    The fused kernels and the dense differentiable path compute exactly this model.
+    The fused kernels and the whole-sequence form compute exactly this model.
 
     Example:
         >>> import torch
@@ -358,5 +358,5 @@ class VisibleFace(MeasurementModel):
         return f"length={self.length:g}, width={self.width:g}, heading_speed={self.heading_speed:g}"
 
 
-# The kernels and the dense path compute the default model (H = [I₄ 0]) and no other.
+# The kernels and the whole-sequence form compute the default model (H = [I₄ 0]) and no other.
 backends.register(PositionVelocity, ("h", "jacobian", "residual", "initial_state"))

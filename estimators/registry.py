@@ -1,6 +1,6 @@
 """Which class's equations a kernel computes: the registry :mod:`estimators.backends` decides by.
 
-A kernel, and the dense differentiable path of :mod:`estimators.dense`, computes the
+A kernel, and the whole-sequence form of :mod:`estimators.dense`, computes the
 equations of one class. Each such class is registered here with the methods that hold those
 equations. An object is served by the nearest registered class in its method resolution
 order whose equation methods it has not overridden: a subclass that adds logging or a
@@ -22,7 +22,7 @@ _REGISTRY: dict[type, tuple[type, tuple[str, ...]]] = {}
 
 
 def register(cls: type, equations: Iterable[str] = ()) -> type:
-    """Declare that a kernel (and the dense path) computes ``cls``'s equations.
+    """Declare that a kernel (and the whole-sequence form) computes ``cls``'s equations.
 
     Args:
         cls: an estimator, gain network or motion model class.
