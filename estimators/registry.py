@@ -4,13 +4,12 @@ A kernel, and the whole-sequence form of :mod:`estimators.dense`, computes the
 equations of one class. Each such class is registered here with the methods that hold those
 equations. An object is served by the nearest registered class in its method resolution
 order whose equation methods it has not overridden: a subclass that adds logging or a
-property keeps the kernel, a subclass that overrides ``step`` or ``predict_entries`` (the
-oracle's known input) takes the reference, and a subclass whose override is equivalent joins
+property keeps the kernel, a subclass that overrides ``step`` or ``predicted_moments`` (the
+oracle's known input) takes the torch step, and a subclass whose override is equivalent joins
 with :func:`register`. Motion models are registered the same way (the kernels know three).
 
-This module imports nothing of the project's, so that the operators' loader
-(:mod:`estimators.ops.library`) and
-:mod:`estimators.backends` (which re-exports these names) both sit above it.
+This module imports nothing of the project's, so that :mod:`estimators.backends` (which
+re-exports these names) and every module that registers a class sit above it.
 """
 
 from __future__ import annotations
