@@ -87,10 +87,11 @@ def initial_estimate(z: Tensor, R: Tensor, mask: Tensor, acceleration_variance: 
         z0, R0 = measurement.initial_state(z0, R0, context0)
     batch = z.shape[:-2]
     state = torch.cat([z0, z0.new_zeros(*batch, 2)], dim=-1)
-    covariance = z.new_zeros(*batch, 6, 6)
-    covariance[..., :N_OBS, :N_OBS] = R0
-    covariance[..., 4, 4] = acceleration_variance
-    covariance[..., 5, 5] = acceleration_variance
+    # Assembled from blocks, not written in place: a traced program then holds operations only
+    # (torch.export cannot save the tensor constants an in-place fill lifts).
+    acceleration = torch.diag_embed(torch.full_like(z0[..., :2], float(acceleration_variance)))
+    covariance = torch.cat([torch.cat([R0, R0.new_zeros(*batch, N_OBS, 2)], -1),
+                            torch.cat([R0.new_zeros(*batch, 2, N_OBS), acceleration], -1)], -2)
     return state, covariance, used
 
 

@@ -43,8 +43,10 @@ def _per_axis(block: Tensor) -> Tensor:
 
 def _entries(rows: list, like: Tensor) -> Tensor:
     """A matrix ``[*B, n, m]`` from rows of ``[*B]`` tensors and numbers (broadcast to ``like``)."""
-    return torch.stack([torch.stack([torch.as_tensor(e, dtype=like.dtype, device=like.device).expand(like.shape)
-                                     for e in row], -1) for row in rows], -2)
+    # Numbers as full_like (an operation, not a tensor constant: torch.export saves programs
+    # whose graphs hold operations only).
+    return torch.stack([torch.stack([e if isinstance(e, Tensor) else torch.full_like(like, float(e)) for e in row], -1)
+                        for row in rows], -2)
 
 
 def _discrete_noise(dt: Tensor) -> Tensor:

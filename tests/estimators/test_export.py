@@ -63,6 +63,18 @@ def test_exported_step_equals_eager_for_any_number_of_tracks(exported_step, trac
         torch.testing.assert_close(value, eager_second[name], rtol=1e-5, atol=1e-5, equal_nan=True, msg=f"{name}")
 
 
+def test_a_saved_program_loads_and_gives_the_same_outputs(exported_step, tmp_path):
+    # torch.export.save refused the filters' programs while the float64 repair's branch held
+    # tensor constants (an in-place fill of the start covariance, numbers turned into tensors).
+    estimator, program = exported_step
+    torch.export.save(program, tmp_path / "step.pt2")
+    loaded = torch.export.load(tmp_path / "step.pt2")
+    seq = random_sequence(batch=7, steps=1, n_points=N_POINTS, seed=2)
+    inputs = (*export.step_inputs(seq[:, 0]), *export.fresh_state(estimator, 7))
+    for saved, original in zip(loaded.module()(*inputs), program.module()(*inputs)):
+        torch.testing.assert_close(saved, original, rtol=0, atol=0, equal_nan=True)
+
+
 def test_exported_program_has_no_validation_or_python_branches_on_data(exported_step):
     """Data-dependent checks run outside: the graph holds no assertion on values (only the
     track count's range), and runs where eager validation would have refused (dt < 0)."""
