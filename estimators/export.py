@@ -37,10 +37,13 @@ from estimators.base import Estimator
 _EXAMPLE_TRACKS = 3
 
 
-def step_inputs(step: TensorDictBase) -> tuple[Tensor, ...]:
-    """``(z, R, mask, dt, is_init)`` of one step's tensordict, as the programs take them."""
+def step_inputs(step: TensorDictBase, estimator: Estimator | None = None) -> tuple[Tensor, ...]:
+    """``(z, R, mask, dt, is_init)`` of one step's (or sequence's) tensordict, as the programs
+    take them, then ``estimator``'s own inputs (:attr:`~Estimator.extra_in_keys`: a measurement
+    model's context such as ``("measurement", "sensor_pose")``), in that order."""
+    extra = () if estimator is None else tuple(step.get(k) for k in estimator.extra_in_keys)
     return (step.get(keys.MEASUREMENT_Z), step.get(keys.MEASUREMENT_R), step.get(keys.MEASUREMENT_MASK),
-            step.get(keys.DT), step.get(keys.IS_INIT)[..., 0])
+            step.get(keys.DT), step.get(keys.IS_INIT)[..., 0], *extra)
 
 
 def fresh_state(estimator: Estimator, n_tracks: int, dtype: torch.dtype = torch.float32, device=None) -> tuple[Tensor, ...]:
@@ -53,11 +56,9 @@ def fresh_state(estimator: Estimator, n_tracks: int, dtype: torch.dtype = torch.
 
 def _state_shapes(estimator: Estimator, dtype) -> list[tuple[tuple[int, ...], bool]]:
     """Each state entry's per-track shape and whether it is floating, from one eager step."""
-    z = torch.zeros(1, 1, 4, dtype=dtype)
-    R = torch.eye(4, dtype=dtype).expand(1, 1, 4, 4)
+    seq = _example_sequence(estimator, 1, None, dtype)
     with torch.no_grad():
-        out = estimator.step(z, R, torch.ones(1, 1, dtype=torch.bool), torch.zeros(1, dtype=dtype),
-                             torch.ones(1, dtype=torch.bool), {})
+        out = estimator.step(*step_inputs(seq[:1, 0]), {k: seq[:1, 0].get(k) for k in estimator.extra_in_keys})
     return [(tuple(out[k].shape[1:]), out[k].is_floating_point()) for k in estimator.state_keys]
 
 
@@ -85,9 +86,11 @@ class StepProgram(nn.Module):
         self.estimator = estimator
         state = list(estimator.state_keys)
         self.output_keys = state + [k for k in estimator.out_keys if k not in state]
+        self.extra_keys = list(estimator.extra_in_keys)  # inputs after is_init, before the state
 
-    def forward(self, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, *state: Tensor) -> tuple[Tensor, ...]:
-        carried = dict(zip(self.estimator.state_keys, state))
+    def forward(self, z: Tensor, R: Tensor, mask: Tensor, dt: Tensor, is_init: Tensor, *rest: Tensor) -> tuple[Tensor, ...]:
+        extra, state = rest[:len(self.extra_keys)], rest[len(self.extra_keys):]
+        carried = {**dict(zip(self.estimator.state_keys, state)), **dict(zip(self.extra_keys, extra))}
         outputs = self.estimator.step(z, R, mask, dt, is_init, carried)
         if self.estimator.float64_fallback and z.dtype != torch.float64:
             if torch.compiler.is_compiling():  # traced: no data-dependent Python
@@ -137,20 +140,33 @@ class SequenceProgram(StepProgram):
         torch.Size([3, 5, 6])
     """
 
-    def forward(self, z, R, mask, dt, is_init, *state):
-        per_step, carried = [], state
+    def forward(self, z, R, mask, dt, is_init, *rest):
+        extra, carried = rest[:len(self.extra_keys)], rest[len(self.extra_keys):]
+        per_step = []
         for t in range(z.shape[1]):
-            out = super().forward(z[:, t], R[:, t], mask[:, t], dt[:, t], is_init[:, t], *carried)
+            out = super().forward(z[:, t], R[:, t], mask[:, t], dt[:, t], is_init[:, t], *(e[:, t] for e in extra), *carried)
             carried = out[:len(self.estimator.state_keys)]
             per_step.append(out)
         return (*(torch.stack(values, 1) for values in zip(*per_step)), *carried)
 
 
-def _example(estimator: Estimator, n_points: int, steps: int | None, dtype) -> tuple[Tensor, ...]:
-    from estimators.testing import random_sequence
+def _example_sequence(estimator: Estimator, n_points: int, steps: int | None, dtype) -> TensorDictBase:
+    """Example inputs of the estimator's measurement model (raw detections with their sensor
+    poses for a radar model; the Cartesian points otherwise, with a sensor pose if it needs one)."""
+    from estimators.measurements import RadarDetection
+    from estimators.testing import random_radar_sequence, random_sequence
 
+    if isinstance(getattr(estimator, "measurement", None), RadarDetection):
+        return random_radar_sequence(batch=_EXAMPLE_TRACKS, steps=steps or 1, n_points=n_points, dtype=dtype, seed=0)
     seq = random_sequence(batch=_EXAMPLE_TRACKS, steps=steps or 1, n_points=n_points, dtype=dtype, seed=0)
-    inputs = step_inputs(seq) if steps else step_inputs(seq[:, 0])
+    if keys.MEASUREMENT_SENSOR_POSE in estimator.extra_in_keys:
+        seq.set(keys.MEASUREMENT_SENSOR_POSE, torch.zeros(*seq.batch_size, n_points, 3, dtype=dtype))
+    return seq
+
+
+def _example(estimator: Estimator, n_points: int, steps: int | None, dtype) -> tuple[Tensor, ...]:
+    seq = _example_sequence(estimator, n_points, steps, dtype)
+    inputs = step_inputs(seq, estimator) if steps else step_inputs(seq[:, 0], estimator)
     return (*inputs, *fresh_state(estimator, _EXAMPLE_TRACKS, dtype))
 
 
@@ -169,6 +185,6 @@ def export_sequence(estimator: Estimator, steps: int, n_points: int = 1,
 def _export(program: nn.Module, example: tuple[Tensor, ...]) -> torch.export.ExportedProgram:
     tracks = torch.export.Dim("tracks", min=1)
     shapes = tuple({0: tracks} for _ in example)
-    shapes = (*shapes[:5], shapes[5:])  # *state is one positional entry holding a tuple
+    shapes = (*shapes[:5], shapes[5:])  # *rest (context, then state) is one positional entry holding a tuple
     with torch.no_grad():
         return torch.export.export(program.eval(), example, dynamic_shapes=shapes)

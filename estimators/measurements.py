@@ -77,8 +77,9 @@ class MeasurementModel(nn.Module):
         difference = z - predicted
         if not any(self.angular):
             return difference
-        angular = torch.tensor(self.angular, device=z.device)
-        return torch.where(angular, wrap_angle(difference), difference)
+        # Per component (a few): operations only, no tensor constant, so exported programs save.
+        return torch.stack([wrap_angle(difference[..., i]) if angle else difference[..., i]
+                            for i, angle in enumerate(self.angular)], -1)
 
     def initial_state(self, z: Tensor, R: Tensor, context: dict) -> tuple[Tensor, Tensor]:
         """Position and velocity ``[*B, 4]`` with covariance ``[*B, 4, 4]`` from one measurement
@@ -299,12 +300,14 @@ class VisibleFace(MeasurementModel):
         d = state[..., :2] - pose[..., :2]
         distance = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
         safe = distance > torch.finfo(state.dtype).tiny  # a point on the sensor: only padding is there
-        u = torch.where(safe, d / torch.where(safe, distance, 1.0), torch.tensor([1.0, 0.0], dtype=state.dtype, device=state.device))
+        # (1, 0) as operations, not a tensor constant: exported programs then save.
+        x_axis = torch.cat([torch.ones_like(d[..., :1]), torch.zeros_like(d[..., :1])], -1)
+        u = torch.where(safe, d / torch.where(safe, distance, 1.0), x_axis)
         distance = torch.where(safe, distance, 1.0)
         v = state[..., 2:4]
         speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
         moving = speed > torch.finfo(state.dtype).tiny
-        e = torch.where(moving, v / torch.where(moving, speed, 1.0), torch.tensor([1.0, 0.0], dtype=state.dtype, device=state.device))
+        e = torch.where(moving, v / torch.where(moving, speed, 1.0), x_axis)
         normal = torch.stack([-e[..., 1], e[..., 0]], -1)
         a, b = (e * u).sum(-1, keepdim=True), (normal * u).sum(-1, keepdim=True)
         L, W = self.length, self.width

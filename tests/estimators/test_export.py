@@ -8,9 +8,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, KalmanFilter, KalmanNet, export, keys, rollout
+from estimators import IMM, KalmanFilter, KalmanNet, RadarDetection, VisibleFace, export, keys, rollout
 from estimators.equations import is_positive_definite
-from estimators.testing import random_sequence
+from estimators.testing import random_radar_sequence, random_sequence
 
 ESTIMATORS = {"KalmanFilter": KalmanFilter, "IMM": IMM, "KalmanNet": KalmanNet}
 N_POINTS = 2
@@ -73,6 +73,28 @@ def test_a_saved_program_loads_and_gives_the_same_outputs(exported_step, tmp_pat
     inputs = (*export.step_inputs(seq[:, 0]), *export.fresh_state(estimator, 7))
     for saved, original in zip(loaded.module()(*inputs), program.module()(*inputs)):
         torch.testing.assert_close(saved, original, rtol=0, atol=0, equal_nan=True)
+
+
+@pytest.mark.parametrize("measurement", [RadarDetection, VisibleFace], ids=["raw-detections", "visible-face"])
+def test_a_filter_with_a_measurement_models_context_exports_and_saves(measurement, tmp_path):
+    # The model's context (the sensor pose) is an input after is_init, before the state.
+    estimator = KalmanFilter(measurement=measurement())
+    program = export.export_step(estimator, n_points=2)
+    torch.export.save(program, tmp_path / "step.pt2")
+    loaded = torch.export.load(tmp_path / "step.pt2").module()
+    if measurement is RadarDetection:
+        seq = random_radar_sequence(batch=6, steps=5, n_points=2, seed=4)
+    else:
+        seq = random_sequence(batch=6, steps=5, n_points=2, seed=4)
+        seq[keys.MEASUREMENT_SENSOR_POSE] = torch.zeros(6, 5, 2, 3)
+    state, states = export.fresh_state(estimator, 6), []
+    for t in range(5):
+        out = loaded(*export.step_inputs(seq[:, t], estimator), *state)
+        state = out[:len(estimator.state_keys)]
+        states.append(out[export.StepProgram(estimator).output_keys.index(keys.POSTERIOR_STATE)])
+    with torch.no_grad():
+        eager = rollout(KalmanFilter(measurement=measurement(), native=False), seq)[keys.POSTERIOR_STATE]
+    torch.testing.assert_close(torch.stack(states, 1), eager, rtol=1e-5, atol=1e-4)
 
 
 def test_exported_program_has_no_validation_or_python_branches_on_data(exported_step):
