@@ -51,6 +51,7 @@ def _best(repeats: int, run) -> float:
 def measure(device: str, sizes: list[int], repeats: int) -> dict:
     """Every row on the tree this process imports (run in a subprocess per tree)."""
     import torch
+    from bench_filters import scan_by_scan  # a sibling module: the pipeline's loop, as the KF/IMM benchmark's
 
     from estimators import IMM, KalmanFilter, keys, rollout
     from estimators.measurements import RadarDetection
@@ -71,17 +72,9 @@ def measure(device: str, sizes: list[int], repeats: int) -> dict:
             if n <= 1000 or device != "cpu":
                 estimator = make(native=False).to(device)
                 step_tds = [seq[:, t].select(*keys.STEP_INPUT_KEYS) for t in range(steps)]
-
-                def scan_by_scan():
-                    carried = None
-                    for step in step_tds:
-                        step = step.clone(False)
-                        if carried is not None:
-                            step.update(carried)
-                        carried = estimator(step).select(*estimator.state_keys)
-
                 with torch.no_grad():
-                    rows[f"{name} scan-by-scan torch N={n}"] = n * steps / _best(repeats, scan_by_scan)
+                    rows[f"{name} scan-by-scan torch N={n}"] = n * steps / _best(
+                        repeats, lambda: scan_by_scan(estimator, step_tds))
     radar = random_radar_sequence(batch=32, steps=100).to(device)
     ekf = KalmanFilter(measurement=RadarDetection()).to(device)
     with torch.no_grad():
