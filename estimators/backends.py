@@ -34,7 +34,7 @@ Example:
     ...     pass
     >>> backends.implementation(LoggingKalmanFilter()) is KalmanFilter
     True
-    >>> backends.choose(LoggingKalmanFilter(native=False), [])
+    >>> backends.step_path(LoggingKalmanFilter(native=False), [])
     'eager'
 """
 
@@ -115,9 +115,6 @@ def step_path(estimator, tensors: Sequence[Tensor]) -> str:
     if getattr(estimator, "step_kernel", False) and native_serves(estimator, tensors):
         return NATIVE
     return COMPILED if estimator.compile else EAGER
-
-
-choose = step_path  # the earlier name
 
 
 SEQUENCE_KERNEL, TRAINING_KERNEL, RECURSION_OPERATOR, RECURSION, STEPS = (

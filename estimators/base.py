@@ -265,11 +265,8 @@ class Estimator(TensorDictModuleBase):
         return {k: torch.stack(v, 1).reshape(*batch, *v[0].shape[1:]) for k, v in outputs.items()}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._step_tensordict(tensordict, self.validate)
-
-    def _step_tensordict(self, tensordict: TensorDictBase, validate: bool) -> TensorDictBase:
         state_keys = self.state_keys
-        if validate:
+        if self.validate:
             check_step_inputs(tensordict, state_keys, getattr(self, "measurement", None))
         state = {k: tensordict.get(k) for k in (*state_keys, *self.extra_in_keys) if tensordict.get(k, None) is not None}
         inputs = (

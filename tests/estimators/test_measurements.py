@@ -167,7 +167,7 @@ def test_position_velocity_through_the_model_path_gives_todays_numbers():
     seq = random_sequence(batch=6, steps=12, n_points=3, dtype=torch.float64, seed=2)
     for estimator in (KalmanFilter().double(), IMM().double()):
         assert estimator.fast_paths_apply()
-        assert backends.choose(estimator, [seq[keys.MEASUREMENT_Z]]) == backends.NATIVE
+        assert backends.step_path(estimator, [seq[keys.MEASUREMENT_Z]]) == backends.NATIVE
         fast = rollout(estimator, seq)
 
         class Generic(type(estimator)):  # the same equations, but not the kernels' class
@@ -175,7 +175,7 @@ def test_position_velocity_through_the_model_path_gives_todays_numbers():
                 return False
 
         generic = Generic(measurement=PositionVelocity()).double()
-        assert backends.choose(generic, [seq[keys.MEASUREMENT_Z]]) == backends.EAGER
+        assert backends.step_path(generic, [seq[keys.MEASUREMENT_Z]]) == backends.EAGER
         slow = rollout(generic, seq)
         for key in (keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE, keys.PRIOR_COVARIANCE, keys.INNOVATION_RESIDUAL,
                     keys.INNOVATION_COVARIANCE, keys.INNOVATION_LOG_LIKELIHOOD):

@@ -151,9 +151,9 @@ def test_backend_is_chosen_by_the_registry_and_a_subclass_can_join(spy):
         finally:
             del backends._REGISTRY[_ScaledStepKalmanFilter]
     inputs = [seq[keys.MEASUREMENT_Z][:, 0]]
-    assert backends.choose(logging, inputs) == backends.NATIVE
-    assert backends.choose(KalmanFilter(native=False), inputs) == backends.EAGER
-    assert backends.choose(KalmanFilter(compile=True, native=False), inputs) == backends.COMPILED
+    assert backends.step_path(logging, inputs) == backends.NATIVE
+    assert backends.step_path(KalmanFilter(native=False), inputs) == backends.EAGER
+    assert backends.step_path(KalmanFilter(compile=True, native=False), inputs) == backends.COMPILED
     with pytest.raises(ValueError, match="no registered base"):
         backends.register(type("Alone", (Estimator,), {}))
 
