@@ -29,6 +29,7 @@ from tensordict import TensorDictBase
 
 from estimators import IMM, keys
 from estimators.motion import ConstantTurn
+from recipes.noise_fit import known_truth
 
 QUANTILES = (0.75, 0.9, 0.95, 0.99)
 MIN_SPEED = 2.0  # m/s: below it the heading, and so the yaw rate, is not defined by the motion
@@ -40,9 +41,7 @@ def yaw_rates(batches: Iterable[TensorDictBase], min_speed: float = MIN_SPEED) -
     values = []
     for batch in batches:
         truth = batch.get(keys.TARGET_STATE).double()
-        known = batch.get(keys.TARGET_MASK)[..., :6].all(-1)
-        if keys.STEP_MASK in batch.keys():
-            known = known & batch.get(keys.STEP_MASK)
+        known = known_truth(batch, 6)
         vx, vy, ax, ay = truth[..., 2], truth[..., 3], truth[..., 4], truth[..., 5]
         speed_squared = vx * vx + vy * vy
         moving = known & (speed_squared >= min_speed**2)

@@ -31,6 +31,13 @@ from estimators.equations import fused_measurement
 POSITION_DOF = 2
 
 
+def known_truth(batch: TensorDictBase, components: int) -> torch.Tensor:
+    """The real steps (``step_mask``, where the batch has one) whose first ``components`` true
+    state components are known: ``[*B, T]`` bool."""
+    known = batch.get(keys.TARGET_MASK)[..., :components].all(-1)
+    return known & batch.get(keys.STEP_MASK) if keys.STEP_MASK in batch.keys() else known
+
+
 def position_noise_scale(batches: Iterable[TensorDictBase], model) -> float:
     """``s`` with ``mean(rᵀ (s R̄)⁻¹ r) = 2`` over every step with a point and a known true
     position, ``r`` the fused point's position residual against ``model.h`` of the truth."""
@@ -39,9 +46,7 @@ def position_noise_scale(batches: Iterable[TensorDictBase], model) -> float:
         z, R, mask = batch.get(keys.MEASUREMENT_Z), batch.get(keys.MEASUREMENT_R), batch.get(keys.MEASUREMENT_MASK)
         fused_z, fused_R, any_point = fused_measurement(z.double(), R.double(), mask)
         truth = batch.get(keys.TARGET_STATE).double()
-        known = any_point & batch.get(keys.TARGET_MASK)[..., :2].all(-1)
-        if keys.STEP_MASK in batch.keys():
-            known &= batch.get(keys.STEP_MASK)
+        known = any_point & known_truth(batch, 2)
         context = {key: batch.get(key)[..., 0, :].double() for key in model.context_keys}  # a step is one scan
         residual = (fused_z - model.h(truth, context))[..., :2][known]
         position_R = fused_R[..., :2, :2][known]

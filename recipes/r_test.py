@@ -32,9 +32,10 @@ from tensordict import TensorDictBase
 
 from estimators import keys
 from estimators.equations import fused_measurement
+from recipes.motion_fit import MIN_SPEED  # the speed above which the heading is defined
+from recipes.noise_fit import known_truth
 
 ASPECT_BINS = (0, 30, 60, 90, 120, 150, 180)  # degrees
-MIN_SPEED = 2.0  # m/s: the heading is defined by the motion above it
 
 
 def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float = 1.0) -> dict:
@@ -47,9 +48,7 @@ def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float
                       for k in (keys.MEASUREMENT_Z, keys.MEASUREMENT_R, keys.MEASUREMENT_MASK))
         fused_z, fused_R, any_point = fused_measurement(z, R, mask)
         truth = batch.get(keys.TARGET_STATE).double()
-        known = any_point & batch.get(keys.TARGET_MASK)[..., :4].all(-1)
-        if keys.STEP_MASK in batch.keys():
-            known = known & batch.get(keys.STEP_MASK)
+        known = any_point & known_truth(batch, 4)
         speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
         if keys.MEASUREMENT_SENSOR_POSE not in batch.keys(True):
             raise ValueError(f"aspect_table: the batches need {keys.MEASUREMENT_SENSOR_POSE!r} (the line of sight)")
