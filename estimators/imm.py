@@ -19,7 +19,7 @@ from estimators.ops import filters
 from estimators import equations as eq
 from estimators.base import Estimator
 from estimators.equations import SigmaPoints
-from estimators.kalman import checked_initial_acceleration_std, schema_outputs
+from estimators.kalman import KalmanFilter, checked_initial_acceleration_std, schema_outputs
 from estimators.measurements import MeasurementModel, PositionVelocity
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
 
@@ -153,10 +153,8 @@ class IMM(Estimator):
         process_noise = torch.stack([m.process_noise(dt) for m in self.models], -3)
         return (c_bar, *eq.predict(mixed_states, mixed_covs, transition, process_noise))
 
-    def fast_paths_apply(self) -> bool:
-        """Whether the kernels and the whole-sequence form compute this filter's update: the
-        default measurement model, linear updates."""
-        return self.sigma_points is None and backends.implementation(self.measurement) is PositionVelocity
+    # The kernels and the whole-sequence form compute it for the same configurations as the KF's.
+    fast_paths_apply = KalmanFilter.fast_paths_apply
 
     # What runs it (estimators.backends decides): the step and sequence kernels, the
     # whole-sequence form of estimators.dense.
