@@ -151,6 +151,13 @@ class EstimationMetrics(Metric):
             for name in ("trace_position_se", "trace_velocity_se", "trace_nees", "trace_nis", "trace_log_volume"):
                 self.add_state(name, [], dist_reduce_fx="cat")
 
+    @classmethod
+    def for_estimator(cls, estimator, **kwargs) -> "EstimationMetrics":
+        """The metric for ``estimator``'s outputs: told its measurement model where that is a
+        4-D one (the step's NIS is then taken against its ``h``)."""
+        model = getattr(estimator, "measurement", None)
+        return cls(measurement=model if model is not None and model.dim == keys.MEASUREMENT_DIM else None, **kwargs)
+
     def update(self, td: TensorDictBase) -> None:  # type: ignore[override]
         f64 = torch.float64
         batch = td.batch_size

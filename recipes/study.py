@@ -292,7 +292,7 @@ def evaluate(estimator: torch.nn.Module, batches: Iterable[TensorDictBase], keep
     computes), and with ``keep_traces`` the per-step arrays of the figures (else None)."""
     from recipes.report import scene_traces, step_arrays
 
-    metric, parts = EstimationMetrics(keep_traces=keep_traces), []
+    metric, parts = EstimationMetrics.for_estimator(estimator, keep_traces=keep_traces), []
     for batch in batches:
         out = rollout(estimator, batch).update(batch.select(*TARGET_KEYS, "meta", strict=False))
         metric.update(out)
@@ -368,8 +368,7 @@ def evaluate_sets(estimator: torch.nn.Module, sets: list[tuple[Hashable, Evaluat
     from recipes.report import scene_traces, step_arrays
 
     keep = set(keep_traces)
-    model = getattr(estimator, "measurement", None) if measurement == "cartesian" else None  # the step NIS's h
-    metrics = {key: EstimationMetrics(keep_traces=key in keep, measurement=model) for key, _ in sets}
+    metrics = {key: EstimationMetrics.for_estimator(estimator, keep_traces=key in keep) for key, _ in sets}
     parts: dict[Hashable, list] = {key: [] for key, _ in sets if key in keep}
 
     def roll(batch: TensorDictBase, owners: list[tuple[Hashable, object]]) -> None:

@@ -121,10 +121,9 @@ class EstimatorTask(L.LightningModule):
         self.warmup_steps = warmup_steps
         self.test_names = list(test_names) if test_names else ["test"]
         self.automatic_optimization = False  # finite guards and clipping need the step in hand
-        model = getattr(estimator, "measurement", None)
-        model = model if model is not None and model.dim == keys.MEASUREMENT_DIM else None  # the step NIS's h
-        self.val_metrics = EstimationMetrics(measurement=model)
-        self.test_metrics = torch.nn.ModuleList(EstimationMetrics(keep_traces=True, measurement=model) for _ in self.test_names)
+        self.val_metrics = EstimationMetrics.for_estimator(estimator)
+        self.test_metrics = torch.nn.ModuleList(EstimationMetrics.for_estimator(estimator, keep_traces=True)
+                                                for _ in self.test_names)
         self.test_results: dict[str, dict[str, float]] = {}
         self.skipped_steps = 0
         self._epoch_skipped: dict[str, int] = {}  # this epoch's skipped optimiser steps, by what was non-finite
