@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from recipes.errors import USER_ERRORS, run_reporting_user_errors  # noqa: F401  (USER_ERRORS: importable from here too)
+from recipes.errors import run_reporting_user_errors
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 # One line each; `kalmanbench --help` prints these without importing Lightning (it is slow to load).

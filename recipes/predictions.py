@@ -64,7 +64,7 @@ def predictions_table(out) -> pa.Table:
 
 def window_identity(datamodule) -> dict[str, np.ndarray]:
     """``window_id`` (sorted) -> split, sequence and track_id of every window of the predict split."""
-    from datamodules.clusters import split_files
+    from datamodules.cluster_files import split_files
 
     tables = [pq.read_table(f, columns=["window_id", "step", *IDENTITY], filters=[("step", "=", 0)])
               for f in split_files(datamodule.path, datamodule.predict_split)]

@@ -24,16 +24,15 @@ from tensordict import TensorDictBase  # noqa: E402
 from estimators import keys  # noqa: E402
 from estimators.equations import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
+from recipes.protocol import CALIBRATION, CONTINUOUS, DETECTION_ROWS, HELD_OUT, HELD_OUT_CENTROID  # noqa: E402
 from recipes.paper import (NOT_RESOLVED, conclusions_table, headline_conclusions, markdown_table,  # noqa: E402
                            paper_comparison, per_seed, with_range)
 
 PAPER_PAIR = ("KalmanNet", "IMM")
 COMPONENTS = keys.STATE_NAMES
 MEASUREMENT = "Measurement"
-SCENE_SPLITS = {"eight": "eight_continuous", "follow": "follow_continuous"}
-HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "test_centroid", "test", "calibration"  # recipes.study's
+SCENE_SPLITS = CONTINUOUS
 EXTRA = "KalmanNet (centre targets)"
-DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")  # recipes.study's rows on raw detections
 
 
 def step_arrays(out: TensorDictBase) -> dict[str, torch.Tensor]:

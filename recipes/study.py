@@ -17,7 +17,7 @@ Protocol: three splits by sequence: ``train`` (trained on), ``validation`` (earl
 every other choice) and ``test``, held out: nothing trains or selects on it, and the report's
 held-out numbers are its (beside the two drives). The simulator writes test sequences of its
 own; a real RadarScenes copy (train and validation only) has every other validation sequence
-in natural name order converted into ``test`` (``datamodules.convert.sequence_splits``). The
+in natural name order converted into ``test`` (``datamodules.conversion_inputs.sequence_splits``). The
 test split and the drives keep their short tracks and tails (padded windows, whose padded
 steps no metric counts). The study runs ``--seeds N`` seeds, each with its own simulated world
 (data seed ``s``) and its own initialisation and training seed (``1000 + s``); every number it
@@ -37,131 +37,25 @@ import math
 import os
 import platform
 import time
-from collections.abc import Callable, Hashable, Iterable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict
 from datetime import datetime, timezone
 from pathlib import Path
 
 import lightning as L
-import numpy as np
 import torch
-from tensordict import TensorDictBase
 
-from datamodules.clusters import RadarClusterDataModule, joined_continuous_tracks, read_manifest
-from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter,
-                        PositionVelocity, RadarDetection, VisibleFace, keys)
-from estimators.baseline import MeasurementBaseline
-from estimators.imm import DEFAULT_TURN_RATE
-from estimators.metrics import EstimationMetrics
-from estimators.rollout import rollout
+from datamodules.cluster_files import read_manifest
+from datamodules.clusters import RadarClusterDataModule
+from estimators import IMM, RadarDetection
+from recipes.evaluation import EvaluationSet, calibration_batch, combine_seeds, evaluate_sets, mean_over_seeds, rounded
 from recipes.motion_fit import QUANTILES, candidate_turn_rates, with_turn_rate
 from recipes.noise_fit import position_noise_scale, scale_position_noise
+from recipes.protocol import (CALIBRATED, CALIBRATION, CONTINUOUS, EVALUATION_WINDOWS, HELD_OUT, HELD_OUT_CENTROID,
+                              INIT_SEED_OFFSET, PADDED_SPLITS, PRESETS, SCENES, SELECTION, SELECTION_CENTROID, Row,
+                              StudyPreset, VISIBLE_FACE_ROW, estimators)
 from recipes.r_test import aspect_table
-from recipes.task import TARGET_KEYS, EstimatorTask, class_name
-
-SCENES = ("eight", "follow")
-# The evaluation sets, in report order. Table I is the held-out test split against centroid
-# targets (as the paper could have it); "test" is the same windows against the true centre,
-# where consistency can be measured; the drives are continuous tracks (as the paper shows
-# them) and, beside them, the K-step windows the filters restart on. The validation split
-# (early stopping) is evaluated too, against both targets, but concludes nothing.
-HELD_OUT_CENTROID, HELD_OUT, CALIBRATION = "test_centroid", "test", "calibration"
-SELECTION_CENTROID, SELECTION = "validation_centroid", "validation"
-CONTINUOUS = {scene: f"{scene}_continuous" for scene in SCENES}
-# Converted with their short tracks and tails padded (``pad_splits``): what is evaluated on
-# keeps at least 95% of its clusters (metrics.json: data.clusters_kept); train and validation
-# are whole K-step windows.
-PADDED_SPLITS = (HELD_OUT, *SCENES)
-INIT_SEED_OFFSET = 1000  # data seed s: initialisation and training seed 1000 + s
-# The filters on the raw detections (RadarDetection; the others take the Cartesian pre-fit).
-DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")
-VISIBLE_FACE_ROW = "IMM (visible face)"
-# Windows per evaluation rollout, by measurement form: the filters on raw detections run the
-# torch step, whose cost is per step, so they take many windows at once (windows are independent).
-EVALUATION_WINDOWS = {"cartesian": 512, "detections": 1024}
-# The filters whose consistency the calibration control checks (the others: see the report).
-CALIBRATED = ("Measurement", "CA Kalman filter", "IMM", "IMM (tuned)", "Oracle", *DETECTION_ROWS, VISIBLE_FACE_ROW)
-
-
-@dataclass(frozen=True)
-class StudyPreset:
-    """Sizes of one study run."""
-
-    simulation: str  # datamodules.simulate preset
-    window: int  # K
-    batch_size: int
-    kalmannet_epochs: int  # at most; early stopping on the validation loss
-    imm_epochs: int  # at most, for the tuned IMM
-    patience: int  # epochs without a better validation loss before training stops
-    imm_batch_size: int  # the tuned IMM's batches
-    seeds: int  # seeds run (each its own simulated world and initialisation), unless --seeds says
-    # The fewest steps of a padded tail window of the test split and the drives (a track with
-    # fewer steps in all is dropped): 3 keeps over 99% of their clusters.
-    min_tail: int = 3
-    learning_rate: float = 1e-3
-    # Adam moves each log-noise and transition logit by about this much a step; at 2e-2 the
-    # tuned IMM's validation loss still fell linearly after 30 epochs of 3 steps.
-    imm_learning_rate: float = 0.1
-
-
-# default's patience 3, at most 30 epochs: trained to convergence in the sense that every trained
-# row's best epoch falls after the first third of its run, on each of the 3 seeds (measured, best
-# epoch from 0 / epochs run: KalmanNet 3/7, 4/8, 19/23; IMM (tuned) 14/18, 4/8, 7/11; KalmanNet
-# (centre targets) 2/6, 17/21, 8/12); no run reached 30 epochs.
-PRESETS = {
-    "smoke": StudyPreset("smoke", window=100, batch_size=8, kalmannet_epochs=2, imm_epochs=2, patience=1, imm_batch_size=16,
-                         seeds=2),
-    "default": StudyPreset("default", window=100, batch_size=32, kalmannet_epochs=30, imm_epochs=30, patience=3,
-                           imm_batch_size=32, seeds=3),
-    "paper": StudyPreset("paper", window=100, batch_size=32, kalmannet_epochs=100, imm_epochs=50, patience=4,
-                         imm_batch_size=32, seeds=3),
-}
-
-
-@dataclass
-class Row:
-    """One estimator of the study: how it is made and what it is trained on (if at all)."""
-
-    estimator: torch.nn.Module
-    trained_on: str | None = None  # "centroid" or "ground_truth" targets; None: not trained
-    needs_truth: bool = False  # reads the true acceleration (only simulated data have it)
-    measurement: str = "cartesian"  # what it is fed: the Cartesian pre-fit or the raw "detections"
-    # Its R's position block rescaled by a factor fitted on each seed's training split against
-    # the true centre (recipes/noise_fit.py): for a model that predicts where on the object the
-    # point lies, whose spread is less than the converter's white offset term.
-    fit_position_noise: bool = False
-    # Its IMM's turn modes at the turn rate chosen on each seed's validation split among the
-    # training split's yaw-rate quantiles (recipes/motion_fit.py), instead of the default.
-    fit_turn_rate: bool = False
-
-
-def _imm(learnable: bool, measurement=None) -> IMM:
-    models = [ConstantVelocity(0.5, learnable=learnable), ConstantAcceleration(0.5, learnable=learnable),
-              ConstantTurn(DEFAULT_TURN_RATE, 0.5, learnable=learnable), ConstantTurn(-DEFAULT_TURN_RATE, 0.5, learnable=learnable)]
-    return IMM(models=models, learnable_transition=learnable, measurement=measurement)
-
-
-def estimators(seed: int) -> dict[str, Row]:
-    """The estimators under study, in report order; ``seed`` (the initialisation seed) draws
-    KalmanNet's initial weights."""
-    torch.manual_seed(seed)  # KalmanNet's initial weights
-    return {
-        "Measurement": Row(MeasurementBaseline()),
-        "KalmanNet": Row(KalmanNet(), trained_on="centroid"),
-        "IMM": Row(_imm(False)),
-        "CA Kalman filter": Row(KalmanFilter(ConstantAcceleration(0.5))),
-        # Tuned against the true centre: against centroid targets (which the measurement all but
-        # equals) the noise grows without bound and the IMM learns to follow the measurement.
-        "IMM (tuned)": Row(_imm(True), trained_on="ground_truth"),
-        "Oracle": Row(OracleFilter(), needs_truth=True),
-        "KalmanNet (centre targets)": Row(KalmanNet(), trained_on="ground_truth"),
-        # The same models without the converter's pre-fit: each selected detection an EKF update.
-        DETECTION_ROWS[0]: Row(_imm(False, RadarDetection()), measurement="detections"),
-        DETECTION_ROWS[1]: Row(KalmanFilter(ConstantAcceleration(0.5), RadarDetection()), measurement="detections"),
-        # The untuned IMM with the visible-face model of a car's nominal size (4.5 x 1.8 m): the
-        # fused point is where the radar sees the car, not its centre.
-        VISIBLE_FACE_ROW: Row(_imm(False, VisibleFace(4.5, 1.8)), fit_position_noise=True, fit_turn_rate=True),
-    }
+from recipes.task import EstimatorTask, class_name
 
 
 def _say(message: str) -> None:
@@ -223,7 +117,7 @@ def prepare_data(out: Path, preset: StudyPreset, seed: int, data: str | None, cl
     centre (only simulated data have it; a real source gives its centroids in both). The test
     split and the drives are converted with their short tails padded (:data:`PADDED_SPLITS`);
     a source without test sequences (real RadarScenes) has every other validation sequence
-    converted into the test split (``datamodules.convert.sequence_splits``).
+    converted into the test split (``datamodules.conversion_inputs.sequence_splits``).
     """
     from datamodules.convert import convert_dataset
     from datamodules.radarscenes import RadarScenes
@@ -265,42 +159,6 @@ def clusters_kept(manifest: dict) -> dict[str, float | None]:
             for split, entry in manifest["splits"].items()}
 
 
-def calibration_batch(batch: TensorDictBase, generator: torch.Generator, measurement=None) -> TensorDictBase:
-    """The same windows with every real point replaced by ``h(truth)`` + noise drawn from its own R.
-
-    A filter whose models are right is consistent on these (NEES about 4): the control that
-    says what the real measurements' NEES measures. Needs the true position and velocity.
-    ``measurement`` is the points' model (default the Cartesian ``(x, y, vx, vy)``).
-    """
-    if not batch.get(keys.TARGET_MASK)[..., :4][batch.get(keys.STEP_MASK)].all():
-        raise ValueError(f"key {keys.TARGET_MASK!r}: the calibration control needs the true position and velocity at every step")
-    model = measurement if measurement is not None else PositionVelocity()
-    z, R, mask = batch.get(keys.MEASUREMENT_Z), batch.get(keys.MEASUREMENT_R), batch.get(keys.MEASUREMENT_MASK)
-    eye = torch.eye(z.shape[-1], dtype=torch.float64)
-    cholesky = torch.linalg.cholesky(torch.where(mask[..., None, None], R.double(), eye))
-    noise = (cholesky @ torch.randn(z.shape, generator=generator, dtype=torch.float64).unsqueeze(-1)).squeeze(-1)
-    truth = batch.get(keys.TARGET_STATE)[..., None, :].double().expand(*z.shape[:-1], keys.STATE_DIM)
-    clean = model.h(truth, {k: batch.get(k).double() for k in model.context_keys})
-    noisy = clean + model.residual(clean + noise, clean)  # angles wrapped
-    synthetic = torch.where(mask[..., None], noisy, z.double()).to(z.dtype)
-    return batch.clone().set(keys.MEASUREMENT_Z, synthetic)
-
-
-@torch.no_grad()
-def evaluate(estimator: torch.nn.Module, batches: Iterable[TensorDictBase], keep_traces: bool = False):
-    """The metrics of ``estimator`` rolled out over ``batches`` (what ``kalmanbench test``
-    computes), and with ``keep_traces`` the per-step arrays of the figures (else None)."""
-    from recipes.report import scene_traces, step_arrays
-
-    metric, parts = EstimationMetrics.for_estimator(estimator, keep_traces=keep_traces), []
-    for batch in batches:
-        out = rollout(estimator, batch).update(batch.select(*TARGET_KEYS, "meta", strict=False))
-        metric.update(out)
-        if keep_traces:
-            parts.append(step_arrays(out))
-    return metric.compute(), (scene_traces(parts, metric) if keep_traces else None)
-
-
 def _trainer(out: Path, name: str, epochs: int, patience: int, progress: bool) -> tuple[L.Trainer, L.pytorch.callbacks.ModelCheckpoint]:
     slug = name.replace(" ", "_").replace("(", "").replace(")", "")
     best = L.pytorch.callbacks.ModelCheckpoint(dirpath=out / "checkpoints" / slug, filename="best", monitor="val/loss",
@@ -337,72 +195,6 @@ def _count(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name}: {value!r}, expected an integer >= {minimum}")
     return value
-
-
-@dataclass
-class EvaluationSet:
-    """One evaluation split of one seed: its K-step windows (``windows()`` yields their
-    batches) or a drive's continuous tracks (``continuous``: the ``(root, split)`` of
-    :func:`~datamodules.clusters.continuous_tracks`)."""
-
-    windows: Callable[[], Iterable[TensorDictBase]] | None = None
-    continuous: tuple[str, str] | None = None
-    transform: Callable[[TensorDictBase], TensorDictBase] | None = None  # applied to the continuous tracks
-
-
-@torch.no_grad()
-def evaluate_sets(estimator: torch.nn.Module, sets: list[tuple[Hashable, EvaluationSet]], measurement: str = "cartesian",
-                  dtype: torch.dtype = torch.float32, keep_traces: Iterable[Hashable] = (),
-                  windows_per_rollout: int = 512) -> dict[Hashable, tuple[dict, dict | None]]:
-    """The metrics of ``estimator`` on each of ``sets`` (by its key), and for the keys in
-    ``keep_traces`` the per-step arrays of the figures (else None).
-
-    The sets share rollouts: every continuous track of every set is rolled out in one
-    ``[tracks, T_max]`` batch, and the windows of all sets in batches of up to
-    ``windows_per_rollout`` windows; each set's metrics count its own rows only. A row's
-    outputs do not depend on the other rows of its batch (but for float rounding: a seed's
-    smoke study alone and beside another differ in 1 of 2926 four-digit numbers, by one in the
-    last digit), so this gives each set's metrics while an estimator whose cost is per step
-    (the torch step, which the filters on raw detections run) pays for far fewer steps.
-    """
-    from recipes.report import scene_traces, step_arrays
-
-    keep = set(keep_traces)
-    metrics = {key: EstimationMetrics.for_estimator(estimator, keep_traces=key in keep) for key, _ in sets}
-    parts: dict[Hashable, list] = {key: [] for key, _ in sets if key in keep}
-
-    def roll(batch: TensorDictBase, owners: list[tuple[Hashable, object]]) -> None:
-        out = rollout(estimator, batch).update(batch.select(*TARGET_KEYS, "meta", strict=False))
-        for key, rows in owners:
-            part = out[rows]
-            metrics[key].update(part)
-            if key in parts:
-                parts[key].append(step_arrays(part))
-
-    drives = [(key, s.continuous) for key, s in sets if s.continuous is not None]
-    if drives:
-        tracks, source = joined_continuous_tracks([d for _, d in drives], dtype, measurement=measurement)
-        transforms = {id(s.transform): s.transform for _, s in sets if s.continuous is not None}
-        if len(transforms) > 1:
-            raise ValueError("evaluate_sets: the continuous tracks of one call share one transform")
-        transform = next(iter(transforms.values()))
-        tracks = transform(tracks) if transform is not None else tracks
-        roll(tracks, [(key, torch.from_numpy(np.flatnonzero(source == i))) for i, (key, _) in enumerate(drives)])
-    pending, owners, count = [], [], 0
-    for key, s in sets:
-        if s.windows is None:
-            continue
-        for batch in s.windows():
-            pending.append(batch)
-            owners.append((key, slice(count, count + batch.shape[0])))
-            count += batch.shape[0]
-            if count >= windows_per_rollout:
-                roll(torch.cat(pending, 0) if len(pending) > 1 else pending[0], owners)
-                pending, owners, count = [], [], 0
-    if pending:
-        roll(torch.cat(pending, 0) if len(pending) > 1 else pending[0], owners)
-    return {key: (metrics[key].compute(), scene_traces(parts[key], metrics[key]) if key in parts and parts[key] else None)
-            for key, _ in sets}
 
 
 class SeedData:
@@ -620,7 +412,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
         return {split: [v.get(split) for v in values] for split in names}
 
     windows = by_split([{s: v["windows"] for s, v in m["splits"].items()} for m in manifests])
-    kept = by_split(_rounded([clusters_kept(m) for m in manifests]))
+    kept = by_split(rounded([clusters_kept(m) for m in manifests]))
     first = manifests[0]
     metrics = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -635,14 +427,14 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                  "sequences": {s: v["sequences"] for s, v in first["splits"].items()},
                  "windows": {s: mean_over_seeds(v) for s, v in windows.items()}, "windows_per_seed": windows,
                  "clusters_kept": {s: mean_over_seeds(v) for s, v in kept.items()}, "clusters_kept_per_seed": kept},
-        "config": {"study": asdict(config), "estimators": described, "trained": _rounded(trained),
-                   "position_noise_scale_per_seed": {n: _rounded([w.noise_scales.get(n) for w in worlds])
+        "config": {"study": asdict(config), "estimators": described, "trained": rounded(trained),
+                   "position_noise_scale_per_seed": {n: rounded([w.noise_scales.get(n) for w in worlds])
                                                      for n in dict.fromkeys(k for w in worlds for k in w.noise_scales)},
-                   "turn_rate_per_seed": {n: _rounded([w.turn_rates.get(n) for w in worlds])
+                   "turn_rate_per_seed": {n: rounded([w.turn_rates.get(n) for w in worlds])
                                           for n in dict.fromkeys(k for w in worlds for k in w.turn_rates)}},
         "versions": _versions(),
-        "results": combine_seeds([_rounded(r) for r in results]),
-        "r_test_per_seed": _rounded(r_tests),
+        "results": combine_seeds([rounded(r) for r in results]),
+        "r_test_per_seed": rounded(r_tests),
     }
     clock.seed_index = 0
     clock("report", lambda: write_report(out, metrics, traces, clock.seconds, clock.per_seed))
@@ -657,53 +449,6 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
              for stage, seconds in clock.seconds.items()))
     _say(f"done in {total:.0f} s: {out / 'report.md'}")
     return metrics
-
-
-def mean_over_seeds(values: list):
-    """The mean of one number's per-seed values, to the report's four digits; None where a
-    seed lacks it (a mean over some of the seeds would not be the mean over seeds). It is
-    computed from the rounded per-seed values that metrics.json holds beside it.
-
-    Example:
-        >>> mean_over_seeds([1.0, 2.0, 4.0]), mean_over_seeds([1.0, None])
-        (2.333, None)
-    """
-    if not values or any(v is None for v in values):
-        return None
-    return _rounded(float(sum(values)) / len(values))
-
-
-def combine_seeds(runs: list[dict]) -> dict:
-    """Each seed's ``results[estimator][split][metric]`` (rounded) -> their mean over seeds
-    (:func:`mean_over_seeds`), with ``<metric>_per_seed`` (the seeds' values in seed order,
-    None where a seed lacks it) beside each metric.
-
-    Example:
-        >>> combine_seeds([{"IMM": {"test": {"position_rmse": 1.0}}}, {"IMM": {"test": {"position_rmse": 2.0}}}])
-        {'IMM': {'test': {'position_rmse': 1.5, 'position_rmse_per_seed': [1.0, 2.0]}}}
-    """
-    combined = {}
-    for name in dict.fromkeys(n for run in runs for n in run):
-        combined[name] = {}
-        for split in dict.fromkeys(s for run in runs for s in run.get(name, {})):
-            entry = {}
-            for metric in dict.fromkeys(m for run in runs for m in run.get(name, {}).get(split, {})):
-                values = [run.get(name, {}).get(split, {}).get(metric) for run in runs]
-                entry[metric] = mean_over_seeds(values)
-                entry[f"{metric}_per_seed"] = values
-            combined[name][split] = entry
-    return combined
-
-
-def _rounded(value):
-    """Four significant digits: the report prints exactly these numbers."""
-    if isinstance(value, dict):
-        return {k: _rounded(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_rounded(v) for v in value]
-    if isinstance(value, float):
-        return float(f"{value:.4g}") if value == value else None
-    return value
 
 
 def main(argv: list[str]) -> int:

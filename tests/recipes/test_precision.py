@@ -13,7 +13,7 @@ import torch
 
 from datamodules.clusters import ClusterWindows
 from estimators import IMM, ConstantAcceleration, KalmanFilter
-from recipes.study import evaluate
+from recipes.evaluation import evaluate
 
 FIELDS = ("position_rmse", "velocity_rmse", "nees_mean", "nis_mean")
 

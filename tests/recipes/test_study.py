@@ -8,7 +8,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from recipes.report import ALL_FIELDS, COMPONENTS, CONSISTENCY_FIELDS, HELD_OUT_FIELDS, _fmt
-from recipes.study import INIT_SEED_OFFSET, PRESETS, run_study
+from recipes.protocol import INIT_SEED_OFFSET, PRESETS
+from recipes.study import run_study
 
 SPLITS = ("train", "validation", "test")
 
