@@ -18,7 +18,8 @@ import torch
 from results_io import write_json  # a sibling module: the scripts run from benchmarks/
 from torch.utils.data import DataLoader
 
-from datamodules.clusters import ClusterWindows, _already_batched, read_manifest
+from datamodules.cluster_files import read_manifest
+from datamodules.clusters import ClusterWindows, _already_batched
 from estimators import KalmanNet, keys, rollout
 from estimators.losses import DistanceWeightedLoss
 

@@ -15,7 +15,8 @@ import os
 import sys
 import time
 
-from datamodules.convert import ConvertOptions, convert_dataset
+from datamodules.conversion_inputs import ConvertOptions
+from datamodules.convert import convert_dataset
 from datamodules.layout import SEQUENCE_CATEGORIES, RadarNoise
 from datamodules.radarscenes import RadarScenesFormatError
 from datamodules.simulate import PRESETS, simulate_dataset

@@ -89,7 +89,7 @@ class Label(enum.IntEnum):
 # sequences.json categories the project knows, each the name of its Parquet split:
 # RadarScenes' own (train, validation), the simulator's held-out traffic (test: nothing trains
 # or selects on it; a real copy has none, and the converter can make it from every other
-# validation sequence, see datamodules.convert.test_from_validation) and its two test drives
+# validation sequence, see datamodules.conversion_inputs.ConvertOptions.test_from_validation) and its two test drives
 # (eight, follow). Any other category is refused by name (a typo would otherwise become a
 # split of its own).
 SEQUENCE_CATEGORIES = ("train", "validation", "test", "eight", "follow")

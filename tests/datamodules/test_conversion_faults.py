@@ -21,7 +21,9 @@ import pytest
 import torch
 
 from datamodules import files, layout
-from datamodules.convert import DROP_REASONS, SUSPECT_REASONS, convert_dataset
+from datamodules.conversion_inputs import SUSPECT_REASONS
+from datamodules.convert import convert_dataset
+from datamodules.sequence_windows import DROP_REASONS
 from datamodules.radarscenes import RadarScenes, RadarScenesFormatError
 from datamodules.schema import as_arrays, read_split
 

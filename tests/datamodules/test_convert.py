@@ -11,7 +11,8 @@ import pytest
 
 from datamodules import convert as convert_module
 from datamodules import geometry, schema
-from datamodules.convert import DROP_REASONS, convert_dataset
+from datamodules.convert import convert_dataset
+from datamodules.sequence_windows import DROP_REASONS
 from datamodules.radarscenes import RadarScenes
 from datamodules.schema import as_arrays, read_split
 
@@ -208,7 +209,7 @@ def test_a_source_without_test_sequences_splits_validation_every_other_sequence(
     """Real RadarScenes has train and validation only: with ``test_from_validation`` the 2nd,
     4th, ... validation sequence in natural name order become ``test`` (sequence_2 before
     sequence_10), the others stay ``validation``."""
-    from datamodules.convert import sequence_splits
+    from datamodules.conversion_inputs import sequence_splits
 
     names = {"sequence_1": "train", "sequence_10": "validation", "sequence_2": "validation", "sequence_7": "train",
              "sequence_3": "validation", "sequence_21": "validation", "sequence_4": "validation"}
@@ -356,7 +357,7 @@ def test_independent_points_count_the_step_b_times(smoke_root, tmp_path):
 
 
 def test_contour_offset_variance_is_that_of_a_point_on_the_perimeter(smoke_root, tmp_path):
-    from datamodules.convert import ConvertOptions
+    from datamodules.conversion_inputs import ConvertOptions
 
     assert ConvertOptions(extent=(2.0, 2.0)).offset_variance == pytest.approx(2 / 3)  # square: E|d|^2 = 4/3
     # Monte Carlo: points uniform on the perimeter of a 4.5 x 1.8 rectangle.
