@@ -127,7 +127,8 @@ def sequence_path(estimator, tensors: Sequence[Tensor], covariances: bool = True
     wanted). Without gradients of the parameters: a sequence kernel, else the whole-sequence
     form, else the steps; with them: KalmanNet's training kernel, else the whole-sequence form
     (differentiable), else the steps."""
-    gradients = needs_gradient((), estimator.parameters())
+    declared = estimator.kernel_components()
+    gradients = needs_gradient((), (*estimator.parameters(), *(declared[1] if declared else ())))
     sequence_kernel = getattr(estimator, "sequence_kernel", False) and not estimator.extra_in_keys
     if not gradients and sequence_kernel and native_serves(estimator, tensors):
         return SEQUENCE_KERNEL
@@ -135,11 +136,10 @@ def sequence_path(estimator, tensors: Sequence[Tensor], covariances: bool = True
             estimator, tensors, training=True):
         return TRAINING_KERNEL
     if whole_sequence_serves(estimator):
-        # The operator: at most MAX_MODELS modes, no known input, and no gradient for dt (its
-        # adjoint gives none for F, which depends on dt and fixed turn rates only).
+        # The operator: at most MAX_MODELS modes and no known input (its adjoint gives the
+        # gradients of F and Q, so of dt and the turn rates, through the torch that builds them).
         operator = (estimator.native and len(getattr(estimator, "models", ((),))) <= library.MAX_MODELS
-                    and not getattr(estimator, "known_input", False) and kernel_accepts(tensors)
-                    and not needs_gradient(tensors[3:4]))
+                    and not getattr(estimator, "known_input", False) and kernel_accepts(tensors))
         return RECURSION_OPERATOR if operator else RECURSION
     return STEPS
 

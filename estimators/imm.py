@@ -166,7 +166,7 @@ class IMM(Estimator):
         unscented modes, more models than they hold)."""
         if not self.fast_paths_apply() or len(self.models) > library.MAX_MODELS:
             return None
-        return [*self.models, self.measurement], [self.transition_logits, *(m.log_noise_std for m in self.models)]
+        return [*self.models, self.measurement], [self.transition_logits, *(t for m in self.models for t in m.tensors())]
 
     def native_step(self, inputs, state):
         return filters.run_step(list(self.models), *inputs, self.initial_acceleration_std**2, self.float64_fallback, state,

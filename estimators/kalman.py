@@ -119,7 +119,7 @@ class KalmanFilter(Estimator):
     def kernel_components(self):
         """The models the kernels also compute, and the tensors the step reads beyond its
         parameters; None where they do not compute this filter (another measurement model, UKF)."""
-        return ([self.motion, self.measurement], [self.motion.log_noise_std]) if self.fast_paths_apply() else None
+        return ([self.motion, self.measurement], self.motion.tensors()) if self.fast_paths_apply() else None
 
     def native_step(self, inputs, state):
         return filters.run_step([self.motion], *inputs, self.initial_acceleration_std**2, self.float64_fallback, state)

@@ -75,6 +75,11 @@ class MotionModel(nn.Module):
     def noise_std(self) -> Tensor:
         return self.log_noise_std.exp()
 
+    def tensors(self) -> list[Tensor]:
+        """The tensors ``F`` and ``Q`` read (one bound in place of a parameter still carries
+        its gradient, so the dispatch asks these, not :meth:`parameters`)."""
+        return [self.log_noise_std]
+
     def transition(self, dt: Tensor) -> Tensor:
         """``F(dt)``: ``[*B] -> [*B, 6, 6]``; the one definition of each model's ``F``."""
         raise NotImplementedError
@@ -148,7 +153,9 @@ class ConstantTurn(MotionModel):
     Args:
         turn_rate: ω in rad/s (0 reduces to constant velocity).
         noise_std: as in :class:`MotionModel`.
-        learnable: as in :class:`MotionModel` (ω itself stays fixed).
+        learnable: as in :class:`MotionModel`.
+        learnable_turn_rate: if True ω is a trainable parameter too (a tuned IMM learns the
+            traffic's turn rates); otherwise it is frozen.
 
     Example:
         >>> import math, torch
@@ -158,16 +165,30 @@ class ConstantTurn(MotionModel):
         [0.0, 1.0]
     """
 
-    def __init__(self, turn_rate: float, noise_std: float = 1.0, learnable: bool = False) -> None:
+    def __init__(self, turn_rate: float, noise_std: float = 1.0, learnable: bool = False,
+                 learnable_turn_rate: bool = False) -> None:
         super().__init__(noise_std=noise_std, learnable=learnable)
         if not math.isfinite(turn_rate):
             raise ValueError(f"turn_rate must be finite, got {turn_rate}")
-        self.turn_rate = float(turn_rate)
+        self.omega = nn.Parameter(torch.tensor(float(turn_rate), dtype=torch.float64), requires_grad=learnable_turn_rate)
 
     kernel_kind = 2
 
+    @property
+    def turn_rate(self) -> float:
+        """ω in rad/s, as a number (the parameter is :attr:`omega`)."""
+        return float(self.omega.detach())
+
+    @turn_rate.setter
+    def turn_rate(self, value: float) -> None:
+        with torch.no_grad():
+            self.omega.fill_(float(value))
+
+    def tensors(self) -> list[Tensor]:
+        return [self.log_noise_std, self.omega]
+
     def transition(self, dt: Tensor) -> Tensor:
-        w = self.turn_rate
+        w = self.omega.to(dt.dtype)
         angle = w * dt
         sin, cos = torch.sin(angle), torch.cos(angle)
         # sin(ωT)/ω and (1-cos ωT)/ω written with sinc so that ω -> 0 is exact (torch.sinc
@@ -185,7 +206,8 @@ class ConstantTurn(MotionModel):
         ], dt)
 
     def extra_repr(self) -> str:
-        return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr()
+        learnable = ", learnable_turn_rate=True" if self.omega.requires_grad else ""
+        return f"turn_rate={self.turn_rate:.4g}, " + super().extra_repr() + learnable
 
 
 # The kernels (estimators/kernels/filters.cpp) compute these three models' equations, each

@@ -56,8 +56,9 @@ void kb_stream_fence();
 // failed_parts[part] counts the updates whose S did not factor. The backward reads the
 // inputs, the forward's outputs and their gradients (grad_*, null where zero) and writes the
 // inputs' gradients: grad_transition_parts [parts, r, r] and grad_initial_parts [parts, r]
-// (summed by the caller), grad_z, grad_R, grad_init_state, grad_init_cov and grad_Q (zeroed
-// by the caller: only the steps that reach them are written) and, with a carry, grad_carry_*.
+// (summed by the caller), grad_z, grad_R, grad_init_state, grad_init_cov, grad_Q and, where
+// not null, grad_F (zeroed by the caller: only the steps that reach them are written) and,
+// with a carry, grad_carry_*.
 struct KbRecursion {
   int64_t n, steps, n_models, has_carry, parts;
   const double *transition, *initial_probabilities, *z, *R, *init_state, *init_cov, *F, *Q;
@@ -66,7 +67,7 @@ struct KbRecursion {
   double *c_bar, *prior_state, *prior_cov, *prob, *state, *cov;
   int64_t* failed_parts;
   const double *grad_c_bar, *grad_prior_state, *grad_prior_cov, *grad_prob, *grad_state, *grad_cov;
-  double *grad_transition_parts, *grad_initial_parts, *grad_z, *grad_R, *grad_init_state, *grad_init_cov, *grad_Q;
+  double *grad_transition_parts, *grad_initial_parts, *grad_z, *grad_R, *grad_init_state, *grad_init_cov, *grad_Q, *grad_F;
   double *grad_carry_prob, *grad_carry_state, *grad_carry_cov;
 };
 

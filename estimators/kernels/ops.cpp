@@ -8,7 +8,7 @@
 //   kalmanbench::filter_step       one Kalman filter step (one model) or IMM step
 //   kalmanbench::filter_sequence   the same over [T, N] time-major sequences, in one call
 //   kalmanbench::imm_recursion     the IMM's (or a KF's: one mode) recursion over [N, T] sequences
-//   kalmanbench::imm_recursion_backward its adjoint: the gradients of every input but F
+//   kalmanbench::imm_recursion_backward its adjoint: the gradients of its inputs (F's where asked)
 //   kalmanbench::kalmannet         KalmanNet's recurrence over [N, T] sequences
 //   kalmanbench::kalmannet_train   the same, recording the training tape (functional)
 //   kalmanbench::kalmannet_backward the adjoint recurrence: every weight's gradient
@@ -555,13 +555,13 @@ std::vector<Tensor> imm_recursion(const Tensor& transition, const Tensor& initia
 }
 
 // The gradients of transition, initial_probabilities, z, R, init_state, init_cov, Q and (with a
-// carry) carry_prob, carry_state, carry_cov, from the forward's inputs, outputs and their
-// gradients (None where zero). F gets none (the caller checks that it needs none).
+// carry) carry_prob, carry_state, carry_cov, and last, with with_F, F's, from the forward's
+// inputs, outputs and their gradients (None where zero).
 std::vector<Tensor> imm_recursion_backward(
     const Tensor& transition, const Tensor& initial_probabilities, const Tensor& z, const Tensor& R, const Tensor& valid,
     const Tensor& is_init, const Tensor& init_state, const Tensor& init_cov, const Tensor& F, const Tensor& Q,
     const std::optional<Tensor>& carry_prob, const std::optional<Tensor>& carry_state, const std::optional<Tensor>& carry_cov,
-    at::TensorList outputs, const c10::List<std::optional<Tensor>>& grads) {
+    at::TensorList outputs, const c10::List<std::optional<Tensor>>& grads, bool with_F) {
   constexpr const char* op = "imm_recursion_backward";
   KbRecursion a{};
   const auto [n, steps, r, carry] = check_recursion(op, a, transition, initial_probabilities, z, R, valid, is_init, init_state,
@@ -594,6 +594,7 @@ std::vector<Tensor> imm_recursion_backward(
   a.grad_z = out[2].data_ptr<double>(), a.grad_R = out[3].data_ptr<double>(), a.grad_init_state = out[4].data_ptr<double>();
   a.grad_init_cov = out[5].data_ptr<double>(), a.grad_Q = out[6].data_ptr<double>();
   if (carry) a.grad_carry_prob = out[7].data_ptr<double>(), a.grad_carry_state = out[8].data_ptr<double>(), a.grad_carry_cov = out[9].data_ptr<double>();
+  if (with_F) out.push_back(at::zeros({n, steps, r, 6, 6}, options)), a.grad_F = out.back().data_ptr<double>();
   if (n > 0 && steps > 0) kb_imm_recursion_backward(a);
   out[0] = transition_parts.sum(0), out[1] = initial_parts.sum(0);
   return out;
@@ -755,7 +756,7 @@ TORCH_LIBRARY(kalmanbench, m) {
   m.def(
       "imm_recursion_backward(Tensor transition, Tensor initial_probabilities, Tensor z, Tensor R, Tensor valid, "
       "Tensor is_init, Tensor init_state, Tensor init_cov, Tensor F, Tensor Q, Tensor? carry_prob, Tensor? carry_state, "
-      "Tensor? carry_cov, Tensor[] outputs, Tensor?[] grads) -> Tensor[]");
+      "Tensor? carry_cov, Tensor[] outputs, Tensor?[] grads, bool with_F) -> Tensor[]");
   m.def("release_memory() -> ()", &release_memory);
   m.def("poison_memory(bool on) -> bool", &poison_memory);
   m.def("tape_shape(int n, int steps, int points, int in_mult, bool double_precision) -> int[]", &tape_shape);

@@ -1,6 +1,6 @@
 // The IMM's whole-sequence recursion (a Kalman filter is its one-mode case) and its adjoint:
 // the differentiable operator kalmanbench::imm_recursion (registered by ops.cpp, its autograd
-// formula by estimators/native_recursion.py).
+// formula by estimators/ops/recursion.py).
 //
 // The same equations as estimators/dense.py's torch recursion (the reference; the tests
 // compare outputs and gradients): per step, mixing with the Markov matrix, model-matched
@@ -313,7 +313,20 @@ inline void update_backward(const double* z, const double* R, const double* x, c
   }
 }
 
-// The prediction's adjoint: G = sym(gP) is Q's gradient; x0's is Fᵀ gx, P0's Fᵀ G F.
+// The prediction's adjoint: G = sym(gP) is Q's gradient; x0's is Fᵀ gx, P0's Fᵀ G F; and, where
+// asked (gF not null), F's: gx x0ᵀ + 2 G F P0 (G and P0 symmetric).
+inline void predict_F_backward(const double* F, const double* x0, const double* P0, const double* gx, const double* G,
+                               double* gF) {
+  double FP0[kD * kD];
+  product<false, false>(F, P0, FP0);
+  for (int a = 0; a < kD; ++a)
+    for (int b = 0; b < kD; ++b) {
+      double s = 0;
+      for (int k = 0; k < kD; ++k) s += G[kD * a + k] * FP0[kD * k + b];
+      gF[kD * a + b] = gx[a] * x0[b] + 2 * s;
+    }
+}
+
 inline void predict_backward(const double* F, const double* gx, const double* G, double* gx0, double* gP0) {
   double GF[kD * kD];
   apply<true>(F, gx, gx0);
@@ -434,6 +447,11 @@ void backward_part(void* context, int64_t part) {
       for (int64_t j = 0; j < r; ++j) {
         const int64_t model = s * r + j;
         for (int e = 0; e < kD * kD; ++e) a.grad_Q[kD * kD * model + e] = gP_prior[j][e];
+        if (a.grad_F) {
+          double P0[kD * kD];
+          mixed_covariance(prev, r, mix, j, P0);
+          predict_F_backward(a.F + kD * kD * model, mix.x0[j], P0, gx_prior[j], gP_prior[j], a.grad_F + kD * kD * model);
+        }
         predict_backward(a.F + kD * kD * model, gx_prior[j], gP_prior[j], gx0[j], gP0[j]);
       }
       // Step t − 1's posterior gradient (its output gradients are added at its turn); what g

@@ -6,8 +6,8 @@ one update with the step's fused points, the mode probabilities), in float64, on
 time. Its autograd formula, registered here, is the operator ``imm_recursion_backward``: the
 adjoint recursion, run backwards over each track, recomputing each step's mixture and
 update from the forward's outputs, gives the gradients of the Markov matrix, the start
-probabilities, the fused measurement, the start estimates, the process noise and the carried
-state. The tests compare every output and every gradient with the torch recursion, and
+probabilities, the fused measurement, the start estimates, the process noise, the carried
+state and, where asked (a learnable turn rate), the transition matrices. The tests compare every output and every gradient with the torch recursion, and
 ``torch.library.opcheck`` checks the operator.
 
 Example:
@@ -59,10 +59,12 @@ def _backward(ctx, grads):
     saved = ctx.saved_tensors
     inputs, outputs = list(saved[:10]), list(saved[-6:])
     carry = list(saved[10:13]) if ctx.has_carry else [None] * 3
+    with_F = ctx.needs_input_grad[8]  # a learnable F (a turn rate): its gradient costs each step's mixed covariance again
     gradients = torch.ops.kalmanbench.imm_recursion_backward(
-        *inputs, *carry, outputs, [None if g is None else g.contiguous() for g in grads[:6]])
+        *inputs, *carry, outputs, [None if g is None else g.contiguous() for g in grads[:6]], with_F)
+    g_F = gradients.pop() if with_F else None
     g_transition, g_initial, g_z, g_R, g_init_state, g_init_cov, g_Q, *g_carry = gradients
-    return (g_transition, g_initial, g_z, g_R, None, None, g_init_state, g_init_cov, None, g_Q,
+    return (g_transition, g_initial, g_z, g_R, None, None, g_init_state, g_init_cov, g_F, g_Q,
             *(g_carry if ctx.has_carry else [None] * 3))
 
 
@@ -80,9 +82,10 @@ def register() -> None:
 
     @torch.library.register_fake("kalmanbench::imm_recursion_backward")
     def _(transition_matrix, initial_probabilities, z, R, valid, is_init, init_state, init_cov, F, Q, carry_prob,
-          carry_state, carry_cov, outputs, grads):
+          carry_state, carry_cov, outputs, grads, with_F):
         out = [torch.empty_like(t) for t in (transition_matrix, initial_probabilities, z, R, init_state, init_cov, Q)]
-        return out + ([] if carry_prob is None else [torch.empty_like(t) for t in (carry_prob, carry_state, carry_cov)])
+        out += [] if carry_prob is None else [torch.empty_like(t) for t in (carry_prob, carry_state, carry_cov)]
+        return out + ([torch.empty_like(F)] if with_F else [])
 
     torch.library.register_autograd("kalmanbench::imm_recursion", _backward, setup_context=_setup_context)
 

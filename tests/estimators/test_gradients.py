@@ -50,9 +50,30 @@ def test_imm_gradcheck_wrt_noise_and_transition():
     assert torch.autograd.gradcheck(loss_of, (log_stds, logits))
 
 
+@pytest.mark.parametrize("native", [False, True], ids=["torch", "operator"])
+def test_imm_gradcheck_wrt_turn_rates_and_dt(native):
+    """A learnable turn rate's gradient and dt's (both through F, dt's through Q too), on the
+    torch recursion and on the recursion operator's adjoint (the path training takes on the CPU)."""
+    from estimators.ops import library
+
+    if native and (library.compiler() is None or not library.available()):
+        pytest.skip("no C++ compiler here")
+    seq = _two_steps(2)
+
+    def loss_of(omegas, dt):
+        imm = IMM(models=[ConstantVelocity(), ConstantTurn(0.4), ConstantTurn(-0.3)], native=native).double()
+        for model, omega in zip(imm.models[1:], omegas.unbind()):
+            _bind(model, "omega", omega)
+        return _loss(imm, seq.clone().set(keys.DT, dt))
+
+    omegas = torch.tensor([0.4, -0.3], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(loss_of, (omegas, seq[keys.DT].clone().requires_grad_()))
+
+
 @pytest.mark.parametrize("make", [
     lambda: KalmanFilter(motion=ConstantAcceleration(0.5, learnable=True)),
-    lambda: IMM(models=[ConstantVelocity(0.5, learnable=True), ConstantTurn(0.3, 0.5, learnable=True)], learnable_transition=True),
+    lambda: IMM(models=[ConstantVelocity(0.5, learnable=True), ConstantTurn(0.3, 0.5, learnable=True, learnable_turn_rate=True)],
+                learnable_transition=True),
 ], ids=["KalmanFilter", "IMM"])
 def test_every_learnable_parameter_gets_a_gradient(make):
     estimator = make()

@@ -39,6 +39,7 @@ def _recursion_inputs(r: int, carried: bool, n=4, steps=20, seed=3):
         "z": z.clone(),
         "R_factor": torch.linalg.cholesky(R),
         "log_std": torch.linspace(-0.5, 0.3, r, dtype=f64),
+        "F_offset": 0.01 * torch.randn(r, 6, 6, generator=g, dtype=f64),  # F's gradient (a learnable turn rate's path)
     }
     if carried:
         leaves.update(carry_logits=torch.randn(n, r, generator=g, dtype=f64), carry_state=torch.randn(n, r, 6, generator=g, dtype=f64),
@@ -54,7 +55,7 @@ def _arguments(r: int, leaves: dict, mask, dt, is_init) -> tuple:
     fused_z, fused_R, valid = fused_measurement(leaves["z"], R, updates)
     safe_dt = torch.where(is_init, torch.ones_like(dt), dt)
     models = _models(r)
-    F = torch.stack([m.transition(safe_dt) for m in models], 2)
+    F = torch.stack([m.transition(safe_dt) for m in models], 2) + leaves["F_offset"]
     Q = torch.stack([m.process_noise(safe_dt) / m.noise_std.double() ** 2 for m in models], 2) * (2 * leaves["log_std"]).exp()[:, None, None]
     carry = None
     if "carry_state" in leaves:
@@ -122,7 +123,7 @@ def test_recursion_operator_passes_opcheck(carried):
     leaves, mask, dt, is_init = _recursion_inputs(3, carried, n=3, steps=6)
     *inputs, carry = _arguments(3, leaves, mask, dt, is_init)
     args = [t.detach().contiguous() for t in (*inputs, *(carry or ()))]
-    differentiable = [k not in (4, 5, 8) for k in range(len(args))]  # not valid, is_init, F
+    differentiable = [k not in (4, 5) for k in range(len(args))]  # not valid, is_init
     args = [t.requires_grad_() if wants else t for t, wants in zip(args, differentiable)]
     torch.library.opcheck(torch.ops.kalmanbench.imm_recursion, args if carried else [*args, None, None, None])
 
