@@ -32,7 +32,14 @@ class RadarModel:
     ``sqrt(L W / (4.5 * 1.8))`` (clipped to [0.15, 2.5]): ~12 at 2 m, ~5 at 15 m, ~3.5 at
     35 m, ~1.7 at 60 m for a car. The object is detected at all in a scan with
     probability ``pd = 0.97 - 0.17 (r/100)^2`` (0.8 times that for pedestrians/cyclists).
-    A detection within 0.35 m of an axle on a side of the body is a wheel: it gets a
+    Where on the object a detection lies (the scattering law; no estimator reads it): a face
+    the sensor sees is picked with probability proportional to its length projected across the
+    line of sight; on it, the point is a specular return at the face's point nearest the sensor
+    (``specular_fraction``, spread ``N(0, 0.1 m)`` along the face), a corner return at one of its
+    ends (``corner_fraction``, ``N(0, corner_spread)`` along it), or else uniform along it; every
+    face point sits ``|N(0, depth_std)|`` inside the face (bumpers, mirrors, panel gaps). An
+    ``interior_fraction`` of detections comes from anywhere under the body (underbody
+    multipath). A detection within 0.35 m of an axle on a side of the body is a wheel: it gets a
     micro-Doppler velocity ``U(-1, 1) * speed`` along the heading.
     """
 
@@ -43,6 +50,11 @@ class RadarModel:
     ghost_fraction: float = 0.08  # share of clutter with a non-zero (multipath) Doppler
     ghost_doppler_std: float = 4.0
     wheel_half_window: float = 0.35
+    specular_fraction: float = 0.25
+    corner_fraction: float = 0.2
+    corner_spread: float = 0.25
+    depth_std: float = 0.2
+    interior_fraction: float = 0.05
     noise: RadarNoise = field(default_factory=RadarNoise)
 
     def expected_detections(self, range_, size_factor):
@@ -58,6 +70,8 @@ class RadarModel:
         out["noise"] = self.noise.to_dict()
         out["count_model"] = "1 + Poisson(12 (r/2)^-0.434 exp(-max(r-40,0)/40) sqrt(LW/8.1) - 1)"
         out["detection_probability_model"] = "0.97 - 0.17 (r/100)^2; x0.8 for pedestrians and cyclists"
+        out["scattering_model"] = ("visible face by projected length; specular at the nearest face point, corner, or uniform "
+                                   "along it; |N(0, depth_std)| inside the face; interior_fraction under the body; wheels")
         return out
 
 
@@ -136,6 +150,30 @@ _VULNERABLE = (Label.PEDESTRIAN, Label.PEDESTRIAN_GROUP, Label.BICYCLE, Label.MO
 _WHEELED = (Label.CAR, Label.LARGE_VEHICLE, Label.TRUCK, Label.BUS, Label.BICYCLE, Label.MOTORIZED_TWO_WHEELER)
 
 
+def _face_points(rng, edge, half_l, half_w, sensor_x, sensor_y, model: RadarModel):
+    """Body-frame points of detections on ``edge`` (0 front, 1 rear, 2 left, 3 right) by the
+    scattering law of :class:`RadarModel`; ``sensor_x``, ``sensor_y``: the sensor in the body frame."""
+    n = len(edge)
+    along_x = edge >= 2  # left and right faces run along the body's x axis
+    half_along = np.where(along_x, half_l, half_w)
+    half_across = np.where(along_x, half_w, half_l)
+    kind = rng.random(n)
+    specular = kind < model.specular_fraction
+    corner = ~specular & (kind < model.specular_fraction + model.corner_fraction)
+    nearest = np.clip(np.where(along_x, sensor_x, sensor_y), -half_along, half_along)
+    end = np.where(rng.random(n) < 0.5, -half_along, half_along)
+    along = np.select([specular, corner], [nearest + rng.normal(0.0, 0.1, n), end + rng.normal(0.0, model.corner_spread, n)],
+                      default=rng.uniform(-1.0, 1.0, n) * half_along)
+    along = np.clip(along, -half_along, half_along)
+    outward = np.where((edge == 0) | (edge == 2), 1.0, -1.0)
+    across = outward * np.maximum(half_across - np.abs(rng.normal(0.0, model.depth_std, n)), 0.0)
+    bx, by = np.where(along_x, along, across), np.where(along_x, across, along)
+    interior = rng.random(n) < model.interior_fraction
+    bx = np.where(interior, rng.uniform(-1.0, 1.0, n) * half_l, bx)
+    by = np.where(interior, rng.uniform(-1.0, 1.0, n) * half_w, by)
+    return bx, by
+
+
 def object_detections(rng, sensor_id, ego: EgoAtScan, obj: ObjectsAtScan, model: RadarModel):
     """Sample detections on the visible contour of each object-scan pair.
 
@@ -181,13 +219,11 @@ def object_detections(rng, sensor_id, ego: EgoAtScan, obj: ObjectsAtScan, model:
     pick = rng.random(n) * cum[pair, -1]
     edge = (pick[:, None] > cum[pair]).sum(axis=1)
     edge = np.minimum(edge, 3)
-    u = rng.random(n)
     hl, hw = half_l[pair], half_w[pair]
-    bx = np.select([edge == 0, edge == 1], [hl, -hl], default=-hl + 2 * hl * u)
-    by = np.select([edge == 2, edge == 3], [hw, -hw], default=-hw + 2 * hw * u)
+    bx, by = _face_points(rng, edge, hl, hw, sbx[pair], sby[pair], model)
     # Wheels: side-edge points near an axle (wheelbase 0.6 L) spin: micro-Doppler.
     axle = 0.3 * obj.length[pair]
-    wheel = (edge >= 2) & (np.minimum(np.abs(bx - axle), np.abs(bx + axle)) < model.wheel_half_window)
+    wheel = (edge >= 2) & (np.abs(np.abs(by) - hw) < 0.5) & (np.minimum(np.abs(bx - axle), np.abs(bx + axle)) < model.wheel_half_window)
     wheel &= np.isin(obj.label[pair], _WHEELED)
     spin = np.where(wheel, rng.uniform(-1.0, 1.0, n) * obj.speed[pair], 0.0)
     hc, hs = c[pair], s[pair]

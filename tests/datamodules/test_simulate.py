@@ -183,3 +183,27 @@ def test_follow_scene_ego_trails_the_target(smoke_root):
     cx, cy = geometry.sequence_to_car(x, y, odo["x_seq"], odo["y_seq"], odo["yaw_seq"])
     assert inside.sum() > 500
     assert np.all(cx[inside] > 5.0) and np.all(np.abs(cy[inside]) < 8.0)  # ahead, on the road
+
+
+def test_the_scattering_law_puts_specular_corner_depth_and_interior_points_where_it_says():
+    """A 4 x 2 m box seen from straight behind (every face point on the rear face): the
+    specular share gathers at the face point nearest the sensor, face points sit
+    ``|N(0, depth_std)|`` inside the face, and the interior share lies deep under the body."""
+    from datamodules.radar_model import _face_points
+
+    model, n = RadarModel(), 200_000
+    rng = np.random.default_rng(0)
+    half_l, half_w = np.full(n, 2.0), np.full(n, 1.0)
+    bx, by = _face_points(rng, np.ones(n, np.int64), half_l, half_w, np.full(n, -20.0), np.full(n, 0.0), model)
+    assert np.all(np.abs(bx) <= 2.0) and np.all(np.abs(by) <= 1.0)
+    deep = bx > -1.0  # more than a metre under the body: only the interior share reaches there
+    face = bx < -2.0 + 1.0
+    interior_share = deep.mean() / 0.75  # 3/4 of the body lies that deep
+    assert abs(interior_share - model.interior_fraction) < 0.005, interior_share
+    depth = (bx[face] + 2.0).mean()
+    assert abs(depth - model.depth_std * np.sqrt(2 / np.pi)) < 0.02, depth  # half-normal's mean (a few interior points added)
+    # Near the sensor's foot (|y| < 0.3 m): the specular share plus the uniform share's 30% of
+    # the face (corners sit at |y| = 1): 0.25 + 0.3 * 0.55, not the uniform law's 0.3.
+    near = (np.abs(by[face]) < 0.3).mean()
+    expected = model.specular_fraction + 0.3 * (1 - model.specular_fraction - model.corner_fraction)
+    assert abs(near - expected) < 0.02, (near, expected)
