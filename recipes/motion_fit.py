@@ -59,6 +59,11 @@ def candidate_turn_rates(batches: Iterable[TensorDictBase], quantiles: Iterable[
     return [round(float(torch.quantile(rates, q)), 2) for q in quantiles]
 
 
+def learned_turn_rates(imm: IMM) -> list[float]:
+    """The turn rates (rad/s) of ``imm``'s coordinated-turn modes, in mode order."""
+    return [model.turn_rate for model in imm.models if isinstance(model, ConstantTurn)]
+
+
 def with_turn_rate(imm: IMM, turn_rate: float) -> IMM:
     """A copy of ``imm`` whose coordinated-turn modes turn at ``±turn_rate`` (each keeps its sign)."""
     if not any(isinstance(m, ConstantTurn) for m in imm.models):

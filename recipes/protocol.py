@@ -94,8 +94,9 @@ class Row:
 
 
 def _imm(learnable: bool, measurement=None) -> IMM:
+    # Learnable: the noise, the Markov matrix and the turn rates (from the default's ±0.35 rad/s).
     models = [ConstantVelocity(0.5, learnable=learnable), ConstantAcceleration(0.5, learnable=learnable),
-              ConstantTurn(DEFAULT_TURN_RATE, 0.5, learnable=learnable), ConstantTurn(-DEFAULT_TURN_RATE, 0.5, learnable=learnable)]
+              *(ConstantTurn(sign * DEFAULT_TURN_RATE, 0.5, learnable=learnable, learnable_turn_rate=learnable) for sign in (1, -1))]
     return IMM(models=models, learnable_transition=learnable, measurement=measurement)
 
 

@@ -49,7 +49,7 @@ from datamodules.cluster_files import read_manifest
 from datamodules.clusters import RadarClusterDataModule
 from estimators import IMM, RadarDetection
 from recipes.evaluation import EvaluationSet, calibration_batch, combine_seeds, evaluate_sets, mean_over_seeds, rounded
-from recipes.motion_fit import QUANTILES, candidate_turn_rates, with_turn_rate
+from recipes.motion_fit import QUANTILES, candidate_turn_rates, learned_turn_rates, with_turn_rate
 from recipes.noise_fit import position_noise_scale, scale_position_noise
 from recipes.protocol import (CALIBRATED, CALIBRATION, CONTINUOUS, EVALUATION_WINDOWS, HELD_OUT, HELD_OUT_CENTROID,
                               INIT_SEED_OFFSET, PADDED_SPLITS, PRESETS, SCENES, SELECTION, SELECTION_CENTROID, Row,
@@ -385,7 +385,8 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                                           "seeds": []})
                 trained[name]["seeds"].append({"data_seed": world.data_seed, "init_seed": world.init_seed,
                                                **{k: v for k, v in info.items() if k not in ("max_epochs", "patience")},
-                                               "warmup_steps": task.warmup_steps})
+                                               "warmup_steps": task.warmup_steps,
+                                               **({"turn_rates": learned_turn_rates(task.estimator)} if imm else {})})
                 estimator = task.estimator
             if row.fit_turn_rate:
                 estimator = clock(f"fit {name}'s turn rate", lambda: world.fitted_turn_rate(row, name, estimator, dtype))
