@@ -60,6 +60,9 @@ class StudyPreset:
     # Adam moves each log-noise and transition logit by about this much a step; at 2e-2 the
     # tuned IMM's validation loss still fell linearly after 30 epochs of 3 steps.
     imm_learning_rate: float = 0.1
+    # The tuned IMM's turn rates (rad/s) take steps of their own size (EstimatorTask's
+    # parameter_learning_rates): at 0.1 their three seeds' learned rates spread over 0.09-1.5.
+    imm_turn_rate_learning_rate: float = 0.01
 
 
 # default's patience 3, at most 30 epochs: trained to convergence in the sense that every trained

@@ -375,7 +375,8 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                 # rate from the first step, one initialisation in ten of the default data diverged.
                 first_epoch = -(-world.manifest["splits"]["train"]["windows"] // config.batch_size)
                 task = EstimatorTask(estimator, learning_rate=config.imm_learning_rate if imm else config.learning_rate,
-                                     precision=precision, warmup_steps=0 if imm else first_epoch)
+                                     precision=precision, warmup_steps=0 if imm else first_epoch,
+                                     parameter_learning_rates={"omega": config.imm_turn_rate_learning_rate} if imm else None)
                 epochs = config.imm_epochs if imm else config.kalmannet_epochs
                 _say(f"seed {world.data_seed}: training {name} against {row.trained_on} targets: up to {epochs} epoch(s) on "
                      f"{world.manifest['splits']['train']['windows']} training windows, early stopping on the validation loss")

@@ -82,6 +82,11 @@ class EstimatorTask(L.LightningModule):
             of the study's default data at 1e-3, measured).
         test_names: names of the test dataloaders, for metric names (linked to the
             DataModule's ``test_splits`` in the CLI).
+        parameter_learning_rates: learning rates of their own for the parameters whose name
+            ends with a key, e.g. ``{"omega": 0.01}``: Adam moves every parameter by about its
+            learning rate a step, and a turn rate in rad/s wants smaller steps than a log noise
+            std (at 0.1 the tuned IMM's learned turn rates went anywhere from 0.09 to 1.5
+            rad/s across three seeds; at 0.01 they agree at 0.47-0.53).
 
     Example:
         >>> from estimators import KalmanNet
@@ -104,6 +109,7 @@ class EstimatorTask(L.LightningModule):
         precision: str = "float32",
         test_names: list[str] | None = None,
         warmup_steps: int = 0,
+        parameter_learning_rates: dict[str, float] | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(estimator, Estimator):
@@ -119,6 +125,10 @@ class EstimatorTask(L.LightningModule):
         if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
             raise ValueError(f"warmup_steps: {warmup_steps!r}, expected an integer >= 0 (optimiser steps; 0: no warm-up)")
         self.warmup_steps = warmup_steps
+        self.parameter_learning_rates = dict(parameter_learning_rates or {})
+        for suffix, rate in self.parameter_learning_rates.items():
+            if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
+                raise ValueError(f"parameter_learning_rates[{suffix!r}]: {rate!r}, expected a number > 0")
         self.test_names = list(test_names) if test_names else ["test"]
         self.automatic_optimization = False  # finite guards and clipping need the step in hand
         self.val_metrics = EstimationMetrics.for_estimator(estimator)
@@ -179,7 +189,13 @@ class EstimatorTask(L.LightningModule):
             refuse_changed_hyperparameters(where, saved, dict(self.hparams))
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.learnable_parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
+        groups: dict[float, list] = {}
+        for name, p in self.estimator.named_parameters():
+            if p.requires_grad:
+                suffix = next((s for s in self.parameter_learning_rates if name.endswith(s)), None)
+                groups.setdefault(self.parameter_learning_rates.get(suffix, self.learning_rate), []).append(p)
+        return torch.optim.Adam([{"params": params, "lr": rate} for rate, params in groups.items()], lr=self.learning_rate,
+                                weight_decay=self.weight_decay)
 
     def forward(self, batch: TensorDictBase, out_keys=None) -> TensorDictBase:
         """Roll the estimator over a ``[B, K]`` batch; outputs (``out_keys``, default all) beside
@@ -214,7 +230,8 @@ class EstimatorTask(L.LightningModule):
             return self._skip("gradient")
         if self.warmup_steps:  # the learning rate ramps up linearly over the first warmup_steps steps
             for group in getattr(optimiser, "optimizer", optimiser).param_groups:
-                group["lr"] = self.learning_rate * min(1.0, (self.global_step + 1) / self.warmup_steps)
+                base = group.setdefault("base_lr", group["lr"])  # each group ramps to its own rate
+                group["lr"] = base * min(1.0, (self.global_step + 1) / self.warmup_steps)
         optimiser.step()
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch.batch_size[0])
         self.log("train/grad_norm", norm.detach(), batch_size=batch.batch_size[0])

@@ -1,5 +1,6 @@
 # IMM over CV, CA, CT(+0.35 rad/s), CT(-0.35 rad/s), untuned as in the paper. Run `kalmanbench test`.
-# To tune it (the "tuned IMM"), set learnable: true on the models and learnable_transition: true.
+# To tune it (the "tuned IMM"), set learnable: true on the models (learnable_turn_rate: true on the turns)
+# and learnable_transition: true; model.parameter_learning_rates gives the turn rates their own step size.
 seed_everything: 0
 trainer:
   accelerator: auto
@@ -28,9 +29,10 @@ model:
         - class_path: estimators.ConstantAcceleration
           init_args: {noise_std: 0.5, learnable: false}
         - class_path: estimators.ConstantTurn
-          init_args: {turn_rate: 0.35, noise_std: 0.5, learnable: false}
+          init_args: {turn_rate: 0.35, noise_std: 0.5, learnable: false, learnable_turn_rate: false}
         - class_path: estimators.ConstantTurn
-          init_args: {turn_rate: -0.35, noise_std: 0.5, learnable: false}
+          init_args: {turn_rate: -0.35, noise_std: 0.5, learnable: false, learnable_turn_rate: false}
+  parameter_learning_rates: {omega: 0.01}
 data:
   path: data/clusters
   batch_size: 64

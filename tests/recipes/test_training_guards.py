@@ -92,3 +92,24 @@ def test_every_epoch_tells_the_data_its_number_for_its_own_shuffle_order():
     data = Batches()
     _trainer().fit(_task(DistanceWeightedLoss()), datamodule=data)
     assert data.epochs == [0, 1]
+
+
+def test_parameters_named_in_parameter_learning_rates_take_steps_of_their_own_size():
+    """Adam moves a parameter by at most about its learning rate a step: the turn rates
+    (``omega``, 1e-3) move by at most 4 steps of it in 4 optimiser steps, the noise (0.1) by
+    far more; a warm-up ramps each group to its own rate."""
+    from estimators import IMM, ConstantTurn, ConstantVelocity
+
+    imm = IMM(models=[ConstantVelocity(0.5, learnable=True), ConstantTurn(0.3, 0.5, learnable=True, learnable_turn_rate=True)])
+    task = EstimatorTask(imm, learning_rate=0.1, parameter_learning_rates={"omega": 1e-3}, warmup_steps=2)
+    start_omega, start_noise = float(imm.models[1].omega), float(imm.models[0].log_noise_std)
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0)
+    trainer.fit(task, datamodule=Batches())
+    assert trainer.global_step == 4
+    assert 0 < abs(float(imm.models[1].omega) - start_omega) <= 4 * 1e-3 * 1.01
+    assert abs(float(imm.models[0].log_noise_std) - start_noise) > 0.05
+    rates = sorted(group["lr"] for group in trainer.optimizers[0].param_groups)
+    assert rates == pytest.approx([1e-3, 0.1])  # past the warm-up: each group at its own rate
+    with pytest.raises(ValueError, match=r"parameter_learning_rates\['omega'\]"):
+        EstimatorTask(imm, parameter_learning_rates={"omega": 0})
