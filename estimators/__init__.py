@@ -4,7 +4,8 @@ from estimators import backends, dense, equations, keys
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
-from estimators.measurements import MeasurementModel, Position, PositionVelocity, RadarDetection, VisibleFace
+from estimators.measurements import (MeasurementModel, Position, PositionVelocity, RadarDetection, VisibleFace,
+                                     VisibleFaceDetection)
 from estimators.kalmannet import KalmanNet
 from estimators.oracle import OracleFilter
 from estimators.motion import ConstantAcceleration, ConstantTurn, ConstantVelocity, MotionModel
@@ -26,6 +27,7 @@ __all__ = [
     "PositionVelocity",
     "RadarDetection",
     "VisibleFace",
+    "VisibleFaceDetection",
     "SigmaPoints",
     "UnscentedKalmanFilter",
     "dense",

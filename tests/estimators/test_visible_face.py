@@ -197,3 +197,70 @@ def test_the_step_nis_of_a_visible_face_filter_is_taken_against_its_h():
     default.update(out[:, 10:])
     assert 3.6 <= told.compute()["nis_mean"] <= 4.4, told.compute()["nis_mean"]
     assert default.compute()["nis_mean"] > 2 * told.compute()["nis_mean"]
+
+
+def test_the_detection_model_is_the_radar_seen_at_the_visible_point_with_the_chain_rule_jacobian():
+    from estimators import RadarDetection, VisibleFaceDetection
+
+    model, face, radar = VisibleFaceDetection(4.5, 1.8), VisibleFace(4.5, 1.8), RadarDetection()
+    g = torch.Generator().manual_seed(2)
+    states = torch.randn(40, 6, generator=g, dtype=f64) * torch.tensor([30, 30, 6, 6, 1, 1], dtype=f64)
+    states[::7, 2:4] *= 0.05  # below heading_speed
+    states[3, 2:4] = 0.0      # at rest
+    poses = torch.randn(40, 3, generator=g, dtype=f64)
+    context = {SENSOR: poses}
+    reflection = torch.cat([face.h(states, context), states[:, 4:]], -1)
+    torch.testing.assert_close(model.h(states, context), radar.h(reflection, context), rtol=0, atol=1e-12)
+    for state, pose in zip(states, poses):
+        expected = torch.autograd.functional.jacobian(lambda s: model.h(s, {SENSOR: pose}), state)
+        torch.testing.assert_close(model.jacobian(state, {SENSOR: pose}), expected, rtol=1e-9, atol=1e-11)
+    # A track starts at the centre behind the detection: h of the start is the detection again.
+    z = model.h(states, context)
+    start, _ = model.initial_state(z, torch.eye(3, dtype=f64).expand(40, 3, 3) * 1e-4, context)
+    moving = states[:, 2:4].norm(dim=-1) > 1.0
+    start_state = torch.cat([start, torch.zeros(40, 2, dtype=f64)], -1)
+    # Its velocity is the radial part of the truth's (the tangential one is unobserved), so the
+    # heading, and with it the offset, is approximate: within a few decimetres of the detection.
+    assert (model.h(start_state, context)[moving, 0] - z[moving, 0]).abs().max() < 0.6
+
+
+def test_on_visible_face_detections_the_ukf_is_consistent_on_most_tracks_and_removes_the_bias():
+    """Raw detections drawn from the model plus their R, cars at 8-14 m/s driving away from
+    the sensors: the UKF's median NEES (4 dof) is about 4 and its position error well below the
+    centre-point radar model's; the EKF (linearised at the start's unknown heading) is far off.
+    Not every track settles: the range rate leaves the heading ambiguous at the start, and
+    about a fifth of the tracks keep a NEES above 20 (the docstring of the model says so)."""
+    from estimators import RadarDetection, UnscentedKalmanFilter, VisibleFaceDetection
+    from estimators.testing import random_radar_sequence
+
+    model = VisibleFaceDetection(4.5, 1.8)
+    seq = random_radar_sequence(batch=400, steps=40, n_points=2, dtype=f64, seed=4, missed_probability=0.0,
+                                distance_range=(25.0, 60.0))
+    g = torch.Generator().manual_seed(4)
+    truth = seq[keys.TARGET_STATE].clone()
+    start = truth[:, 0, :2]
+    heading = torch.atan2(start[:, 1], start[:, 0]) + (2 * torch.rand(400, generator=g, dtype=f64) - 1)  # away, ±1 rad
+    velocity = (8 + 6 * torch.rand(400, 1, generator=g, dtype=f64)) * torch.stack([heading.cos(), heading.sin()], -1)
+    elapsed = torch.cumsum(torch.where(seq[keys.IS_INIT][..., 0], 0.0, seq[keys.DT]), -1)[..., None]
+    truth[..., :2] += velocity[:, None] * elapsed
+    truth[..., 2:4] += velocity[:, None]
+    seq[keys.TARGET_STATE] = truth
+    R = seq[keys.MEASUREMENT_R]
+    noise = (torch.linalg.cholesky(R) @ torch.randn(*R.shape[:-1], 1, generator=g, dtype=f64))[..., 0]
+    clean = model.h(truth[..., None, :].expand(*R.shape[:-2], 6), {SENSOR: seq[SENSOR]})
+    seq[keys.MEASUREMENT_Z] = model.residual(clean + noise, torch.zeros_like(clean))
+
+    def run(filter_class, measurement):
+        out = rollout(filter_class(ConstantAcceleration(0.5), measurement, initial_acceleration_std=1.0).double(), seq)
+        nees = _nees(out, seq)[:, 10:]
+        error = (out[keys.POSTERIOR_STATE] - truth)[:, 10:, :2].norm(dim=-1).mean().item()
+        print(f"{filter_class.__name__} {type(measurement).__name__}: NEES median {nees.median():.2f}, "
+              f"tracks above 20 {(nees.mean(1) > 20).double().mean():.2f}, position error {error:.2f} m")
+        return nees.median().item(), error
+
+    nees, error = run(UnscentedKalmanFilter, model)
+    assert 3.5 <= nees <= 6.5, nees
+    centre_nees, centre_error = run(UnscentedKalmanFilter, RadarDetection())
+    assert centre_nees > 20 * nees and error < 0.7 * centre_error, (centre_nees, error, centre_error)
+    ekf_nees, _ = run(KalmanFilter, model)
+    assert ekf_nees > 20 * nees
