@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from estimators import (IMM, ConstantAcceleration, ConstantTurn, ConstantVelocity, KalmanFilter, KalmanNet, OracleFilter,
-                        RadarDetection, VisibleFace)
+                        RadarDetection, UnscentedKalmanFilter, VisibleFace, VisibleFaceDetection)
 from estimators.baseline import MeasurementBaseline
 from estimators.imm import DEFAULT_TURN_RATE
 
@@ -32,8 +32,9 @@ CONTINUOUS = {scene: f"{scene}_continuous" for scene in SCENES}
 PADDED_SPLITS = (HELD_OUT, *SCENES)
 INIT_SEED_OFFSET = 1000  # data seed s: initialisation and training seed 1000 + s
 # The filters on the raw detections (RadarDetection; the others take the Cartesian pre-fit).
-DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)")
+DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)", "CA UKF (visible face, raw detections)")
 VISIBLE_FACE_ROW = "IMM (visible face)"
+VISIBLE_FACE_DETECTIONS_ROW = DETECTION_ROWS[2]
 # Windows per evaluation rollout, by measurement form: the filters on raw detections run the
 # torch step, whose cost is per step, so they take many windows at once (windows are independent).
 EVALUATION_WINDOWS = {"cartesian": 512, "detections": 1024}
@@ -123,4 +124,9 @@ def estimators(seed: int) -> dict[str, Row]:
         # The untuned IMM with the visible-face model of a car's nominal size (4.5 x 1.8 m): the
         # fused point is where the radar sees the car, not its centre.
         VISIBLE_FACE_ROW: Row(_imm(False, VisibleFace(4.5, 1.8)), fit_position_noise=True, fit_turn_rate=True),
+        # The same model on the raw detections: each detection seen at the visible point. An
+        # unscented filter: the heading comes from a velocity radar sees only radially, and an
+        # EKF linearised at a wrong heading diverges (estimators.measurements.VisibleFaceDetection).
+        VISIBLE_FACE_DETECTIONS_ROW: Row(UnscentedKalmanFilter(ConstantAcceleration(0.5), VisibleFaceDetection(4.5, 1.8)),
+                                         measurement="detections"),
     }

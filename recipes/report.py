@@ -439,7 +439,8 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
     if detection_rows:
         lines += ["## Without the pre-fit: the filters on the raw radar detections", "",
                   "The same windows and the same b-point selection, but each selected raw detection (range, azimuth, "
-                  "compensated Doppler in its sensor's frame, with the sensor's pose) is an extended-Kalman update, instead "
+                  "compensated Doppler in its sensor's frame, with the sensor's pose) is an extended-Kalman update (the "
+                  "visible-face row's: an unscented one, of the detection seen at the car's expected visible point), instead "
                   "of the converter's Cartesian points and Doppler velocity fit. R holds the sensor's noise, the contour "
                   "offset (shared by the step's points, so each carries b times its share) and the cluster's Doppler "
                   "spread. A single detection informs the radial velocity only; NIS is per update (3 dof) summed over "

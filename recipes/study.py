@@ -47,7 +47,7 @@ import torch
 
 from datamodules.cluster_files import read_manifest
 from datamodules.clusters import RadarClusterDataModule
-from estimators import IMM, RadarDetection
+from estimators import IMM
 from recipes.evaluation import EvaluationSet, calibration_batch, combine_seeds, evaluate_sets, mean_over_seeds, rounded
 from recipes.motion_fit import QUANTILES, candidate_turn_rates, learned_turn_rates, with_turn_rate
 from recipes.noise_fit import position_noise_scale, scale_position_noise
@@ -280,7 +280,7 @@ class SeedData:
             sets = {split: EvaluationSet(windows=None if s.windows is None else (lambda w=s.windows: map(transform, w())),
                                          continuous=s.continuous, transform=transform) for split, s in sets.items()}
         if self.simulated and name in CALIBRATED:
-            model = RadarDetection() if measurement == "detections" else getattr(row.estimator, "measurement", None)
+            model = getattr(row.estimator, "measurement", None)  # the row's own: h(truth) + noise from its R
             scaled = transform if transform is not None else (lambda b: b)
 
             def calibration():  # the noise drawn from the R the row is given
