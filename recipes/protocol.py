@@ -66,10 +66,9 @@ class StudyPreset:
     imm_turn_rate_learning_rate: float = 0.01
 
 
-# default's patience 3, at most 30 epochs: trained to convergence in the sense that every trained
-# row's best epoch falls after the first third of its run, on each of the 3 seeds (measured, best
-# epoch from 0 / epochs run: KalmanNet 3/7, 4/8, 19/23; IMM (tuned) 14/18, 4/8, 7/11; KalmanNet
-# (centre targets) 2/6, 17/21, 8/12); no run reached 30 epochs.
+# default's patience 3, at most 30 epochs; no run reaches 30 (measured, best epoch from 0 / epochs
+# run, seeds 0-2: KalmanNet 5/9, 7/11, 10/14; IMM (tuned) 20/24, 9/13, 7/11; KalmanNet (centre
+# targets) 3/7, 1/5, 19/23: its seed 1's best epoch lies in the first third of its run).
 PRESETS = {
     "smoke": StudyPreset("smoke", window=100, batch_size=8, kalmannet_epochs=2, imm_epochs=2, patience=1, imm_batch_size=16,
                          seeds=2),

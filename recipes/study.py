@@ -456,7 +456,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="kalmanbench study", description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                        help="run size: smoke (2 seeds, about 1 minute, the tests'), default (3 seeds, about 9 "
+                        help="run size: smoke (2 seeds, about 1 minute, the tests'), default (3 seeds, about 10 "
                              "minutes on 2 shared CPU cores), paper (the paper's sizes; meant for a GPU) "
                              "(default: %(default)s)")
     parser.add_argument("--data",
