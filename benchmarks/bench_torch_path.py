@@ -82,8 +82,9 @@ def measure(device: str, sizes: list[int], repeats: int) -> dict:
     batch = random_sequence(batch=32, steps=100, n_points=4, seed=1).to(device)
     for name, make in (("KF", KalmanFilter), ("IMM-4", IMM)):
         estimator = make(native=False).to(device)
-        for p in estimator.parameters():
-            if p.dtype.is_floating_point:
+        for parameter_name, p in estimator.named_parameters():
+            # The noise and the Markov matrix: what every tree learns (turn rates, "omega", came later).
+            if p.dtype.is_floating_point and not parameter_name.endswith("omega"):
                 p.requires_grad_(True)
         estimator.float()
 
