@@ -35,6 +35,7 @@ INIT_SEED_OFFSET = 1000  # data seed s: initialisation and training seed 1000 + 
 DETECTION_ROWS = ("IMM (raw detections)", "CA EKF (raw detections)", "CA UKF (visible face, raw detections)")
 VISIBLE_FACE_ROW = "IMM (visible face)"
 VISIBLE_FACE_DETECTIONS_ROW = DETECTION_ROWS[2]
+VISIBLE_FACE_ROWS = (VISIBLE_FACE_ROW, VISIBLE_FACE_DETECTIONS_ROW)
 # Windows per evaluation rollout, by measurement form: the filters on raw detections run the
 # torch step, whose cost is per step, so they take many windows at once (windows are independent).
 EVALUATION_WINDOWS = {"cartesian": 512, "detections": 1024}

@@ -10,6 +10,7 @@ measurement model predicts, ``h(x) − p`` (the visible face of a nominal box), 
 standard deviations of what it leaves, ``z̄ − h(x)``; and the standard deviations ``R̄`` gives
 (the converter's, and scaled as the visible-face row uses it). A white, zero-mean R is right
 where the measured mean is near 0 and the standard deviations match R's.
+:func:`nees_by_aspect` says where a filter's NEES comes from, in the same bins.
 
 Example:
     >>> import torch
@@ -29,13 +30,60 @@ from collections.abc import Iterable
 
 import torch
 from tensordict import TensorDictBase
+from torch import Tensor
 
 from estimators import keys
 from estimators.equations import fused_measurement
+from estimators.metrics import mahalanobis
+from estimators.rollout import rollout
 from recipes.motion_fit import MIN_SPEED  # the speed above which the heading is defined
 from recipes.noise_fit import known_truth
 
 ASPECT_BINS = (0, 30, 60, 90, 120, 150, 180)  # degrees
+
+
+def _sight(truth: Tensor, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per step: the aspect (degrees, the angle between the line of sight and the heading), the
+    line of sight ``u`` and the range, from the true state ``[..., 6]`` and the sensor pose."""
+    sight = truth[..., :2] - pose[..., :2]
+    distance = torch.linalg.vector_norm(sight, dim=-1)
+    u = sight / distance.clamp_min(torch.finfo(sight.dtype).tiny)[..., None]
+    speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
+    heading = truth[..., 2:4] / speed.clamp_min(torch.finfo(sight.dtype).tiny)[..., None]
+    return torch.rad2deg(torch.acos((u * heading).sum(-1).clamp(-1, 1))), u, distance
+
+
+@torch.no_grad()
+def nees_by_aspect(estimator, batches: Iterable[TensorDictBase]) -> dict:
+    """Where a filter's NEES (position and velocity, 4 dof) comes from: per aspect bin, over
+    every real step of a moving target with a known true state, the steps, the mean and the
+    median NEES and the bin's share of the NEES summed over all steps; and overall, the mean,
+    the median and the share of that sum that the 5% largest values carry (a tail: a few
+    unsettled tracks, or one aspect the model gets wrong)."""
+    aspects, values = [], []
+    for batch in batches:
+        out = rollout(estimator, batch)
+        truth = batch.get(keys.TARGET_STATE).double()
+        error = (truth - out.get(keys.POSTERIOR_STATE).double())[..., :4]
+        nees, _, ok = mahalanobis(error, out.get(keys.POSTERIOR_COVARIANCE).double()[..., :4, :4])
+        speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
+        use = batch.get(keys.STEP_MASK) & known_truth(batch, 4) & (speed >= MIN_SPEED) & ok
+        aspect, _, _ = _sight(truth, batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double())
+        aspects.append(aspect[use])
+        values.append(nees[use])
+    aspect, nees = torch.cat(aspects), torch.cat(values)
+    if not len(nees):
+        raise ValueError("nees_by_aspect: no step with a known true state of a moving target")
+    total, bins = float(nees.sum()), []
+    for low, high in zip(ASPECT_BINS[:-1], ASPECT_BINS[1:]):
+        inside = (aspect >= low) & ((aspect < high) | (high == ASPECT_BINS[-1]))
+        row = {"aspect_deg": f"{low}-{high}", "count": int(inside.sum())}
+        if row["count"]:
+            part = nees[inside]
+            row.update(mean=float(part.mean()), median=float(part.median()), share=float(part.sum()) / total)
+        bins.append(row)
+    largest = nees.sort(descending=True).values[: max(1, len(nees) // 20)]
+    return {"bins": bins, "mean": float(nees.mean()), "median": float(nees.median()), "top_5_percent_share": float(largest.sum()) / total}
 
 
 def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float = 1.0) -> dict:
@@ -53,13 +101,11 @@ def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float
         if keys.MEASUREMENT_SENSOR_POSE not in batch.keys(True):
             raise ValueError(f"aspect_table: the batches need {keys.MEASUREMENT_SENSOR_POSE!r} (the line of sight)")
         pose = batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double()  # a step is one scan of one sensor
-        sight = truth[..., :2] - pose[..., :2]
-        distance = torch.linalg.vector_norm(sight, dim=-1)
+        aspect, u, distance = _sight(truth, pose)
         use = known & (speed >= MIN_SPEED) & (distance > 0)
-        u = sight[use] / distance[use][:, None]
+        u = u[use]
         frame = torch.stack([u, torch.stack([-u[:, 1], u[:, 0]], -1)], -2)  # rows: radial, tangential
-        heading = truth[..., 2:4][use] / speed[use][:, None]
-        columns["aspect"].append(torch.rad2deg(torch.acos((u * heading).sum(-1).clamp(-1, 1))))
+        columns["aspect"].append(aspect[use])
         columns["error"].append((frame @ (fused_z[..., :2][use] - truth[..., :2][use])[..., None])[..., 0])
         context = {k: pose[use] for k in model.context_keys}
         predicted = model.h(truth[use], context)[..., :2]

@@ -226,6 +226,27 @@ R_TEST_FIELDS = [("count", "steps"), ("mean_radial", "mean radial (m)"), ("model
                  ("model_R_std_tangential", "model R std tangential (m)")]
 
 
+def _seed_mean(values: list, field: str):
+    numbers = [v[field] for v in values if v is not None and v.get(field) is not None]
+    return sum(numbers) / len(numbers) if numbers else None
+
+
+def table_nees_by_aspect(by_row: dict[str, list]) -> str:
+    """Per row and aspect bin: steps (summed over seeds), mean and median NEES and the share of
+    the sum (means over seeds); a last line per row with its overall mean, median and the 5%
+    largest values' share."""
+    rows = []
+    for name, seed_values in by_row.items():
+        seeds = [s for s in seed_values if s is not None]
+        for i, first in enumerate(seeds[0]["bins"]):
+            bins = [s["bins"][i] for s in seeds]
+            rows.append([name, first["aspect_deg"], str(sum(b["count"] for b in bins)),
+                         *(_fmt(_seed_mean(bins, field)) for field in ("mean", "median", "share"))])
+        rows.append([name, "all", "", _fmt(_seed_mean(seeds, "mean")), _fmt(_seed_mean(seeds, "median")),
+                     f"largest 5%: {_fmt(_seed_mean(seeds, 'top_5_percent_share'))}"])
+    return markdown_table(["estimator", "aspect (deg)", "steps", "mean NEES", "median NEES", "share of the sum"], rows)
+
+
 def table_r_test(per_seed: list[dict]) -> str:
     """Per aspect bin: each :data:`R_TEST_FIELDS` value, the mean over seeds (steps: their sum)."""
     rows = []
@@ -464,6 +485,12 @@ def write_report(out: Path, metrics: dict, traces: dict[str, dict], stage_second
                   "the visible-face model predicts, what it leaves (left), and the standard deviations the converter's R "
                   "gives and the visible-face row's scaled R. A white R is right where the mean is 0 and the standard "
                   "deviations match. Means over the seeds.", "", table_r_test(metrics["r_test_per_seed"]), ""]
+    if metrics.get("nees_by_aspect_per_seed"):
+        lines += ["## Where the visible-face rows' NEES comes from", "",
+                  "The held-out test split, every real step of a moving target, in the R test's aspect bins: the mean and "
+                  "median NEES (4 dof) and the bin's share of the NEES summed over all steps; below, the share the 5% "
+                  "largest values carry. Means over the seeds (steps: their sum).", "",
+                  table_nees_by_aspect(metrics["nees_by_aspect_per_seed"]), ""]
     if metrics["config"].get("position_noise_scale_per_seed") or metrics["config"].get("turn_rate_per_seed"):
         lines += ["## Fitted on the training split, chosen on the validation split", "",
                   "The visible-face row's R position scale is fitted on the training split against the true centre; its two "

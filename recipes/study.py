@@ -53,8 +53,8 @@ from recipes.motion_fit import QUANTILES, candidate_turn_rates, learned_turn_rat
 from recipes.noise_fit import position_noise_scale, scale_position_noise
 from recipes.protocol import (CALIBRATED, CALIBRATION, CONTINUOUS, EVALUATION_WINDOWS, HELD_OUT, HELD_OUT_CENTROID,
                               INIT_SEED_OFFSET, PADDED_SPLITS, PRESETS, SCENES, SELECTION, SELECTION_CENTROID, Row,
-                              StudyPreset, VISIBLE_FACE_ROW, estimators)
-from recipes.r_test import aspect_table
+                              StudyPreset, VISIBLE_FACE_ROW, VISIBLE_FACE_ROWS, estimators)
+from recipes.r_test import aspect_table, nees_by_aspect
 from recipes.task import EstimatorTask, class_name
 
 
@@ -345,7 +345,13 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
     simulated = worlds[0].simulated
     rows = [estimators(world.init_seed) for world in worlds]
     results = [{} for _ in worlds]
-    traces, trained, described = {}, {}, {}
+    traces, trained, described, aspect_nees = {}, {}, {}, {}
+
+    def locate_nees(name: str, world: SeedData, estimator, held_out: EvaluationSet) -> None:
+        """For a visible-face row on simulated data: where its held-out NEES comes from, per aspect."""
+        if name in VISIBLE_FACE_ROWS and world.simulated:
+            aspect_nees.setdefault(name, [None] * len(worlds))[world.index] = clock(
+                f"NEES by aspect of {name}", lambda: nees_by_aspect(estimator, held_out.windows()))
     for name, row in rows[0].items():
         if (row.needs_truth or row.trained_on == "ground_truth" or row.fit_position_noise or row.fit_turn_rate) and not simulated:
             _say(f"no ground truth in this data: the {name!r} row is left out")
@@ -363,6 +369,9 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                 results[index].setdefault(name, {})[split] = values
                 if trace is not None:
                     traces.setdefault(name, {})[split] = trace
+            for world in worlds:
+                clock.seed_index = world.index
+                locate_nees(name, world, estimator, dict(sets)[(world.index, HELD_OUT)])
             continue
         for world, seed_rows in zip(worlds, rows):
             clock.seed_index = world.index
@@ -400,6 +409,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                 results[world.index].setdefault(name, {})[split] = values
                 if trace is not None:
                     traces.setdefault(name, {})[split] = trace
+            locate_nees(name, world, estimator, dict(sets)[HELD_OUT])
     r_tests = []  # the R test of each seed's held-out split, with the visible-face row's model and scale
     if VISIBLE_FACE_ROW in described and simulated:
         model = rows[0][VISIBLE_FACE_ROW].estimator.measurement
@@ -437,6 +447,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
         "versions": _versions(),
         "results": combine_seeds([rounded(r) for r in results]),
         "r_test_per_seed": rounded(r_tests),
+        "nees_by_aspect_per_seed": rounded(aspect_nees),
     }
     clock.seed_index = 0
     clock("report", lambda: write_report(out, metrics, traces, clock.seconds, clock.per_seed))

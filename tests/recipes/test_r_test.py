@@ -65,3 +65,26 @@ def test_without_a_sensor_pose_or_moving_targets_it_says_so():
     batch[keys.TARGET_STATE][..., 2:4] = 0.0
     with pytest.raises(ValueError, match="moving target"):
         aspect_table([batch], PositionVelocity())
+
+
+def test_nees_by_aspect_of_a_consistent_filter_is_chi_square_in_every_bin():
+    """Point targets whose measurements are truth plus noise from R, a KF with the truth's
+    motion model: NEES about 4 overall and in the bins, the bins' shares summing to 1, and the
+    5% largest values carrying the χ²(4) share, E[X; X > q₀.₉₅] / E[X] = P(χ²₆ > 9.488) ≈ 0.148
+    (a filter with a tail of unsettled tracks carries far more)."""
+    from estimators import ConstantAcceleration, KalmanFilter
+    from estimators.testing import random_sequence
+    from recipes.r_test import nees_by_aspect
+
+    seq = random_sequence(batch=400, steps=40, n_points=1, dtype=F64, seed=6, missed_probability=0.0)
+    seq[keys.MEASUREMENT_SENSOR_POSE] = torch.full((400, 40, 1, 3), -200.0, dtype=F64)  # a sensor far from every track
+    seq[keys.STEP_MASK] = torch.ones(400, 40, dtype=torch.bool)
+    seq[keys.STEP_MASK][:, :10] = False  # past the start
+    kf = KalmanFilter(ConstantAcceleration(0.5), initial_acceleration_std=1.0).double()
+    result = nees_by_aspect(kf, [seq])
+    assert 3.6 <= result["mean"] <= 4.4, result["mean"]
+    assert 0.12 <= result["top_5_percent_share"] <= 0.18, result["top_5_percent_share"]
+    assert sum(b.get("share", 0.0) for b in result["bins"]) == pytest.approx(1.0)
+    for row in result["bins"]:
+        if row["count"] > 500:
+            assert 3.3 <= row["mean"] <= 4.7, row
