@@ -347,11 +347,11 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
     results = [{} for _ in worlds]
     traces, trained, described, aspect_nees = {}, {}, {}, {}
 
-    def locate_nees(name: str, world: SeedData, estimator, held_out: EvaluationSet) -> None:
+    def locate_nees(name: str, world: SeedData, estimator, sets: dict, key) -> None:
         """For a visible-face row on simulated data: where its held-out NEES comes from, per aspect."""
         if name in VISIBLE_FACE_ROWS and world.simulated:
             aspect_nees.setdefault(name, [None] * len(worlds))[world.index] = clock(
-                f"NEES by aspect of {name}", lambda: nees_by_aspect(estimator, held_out.windows()))
+                f"NEES by aspect of {name}", lambda: nees_by_aspect(estimator, sets[key].windows()))
     for name, row in rows[0].items():
         if (row.needs_truth or row.trained_on == "ground_truth" or row.fit_position_noise or row.fit_turn_rate) and not simulated:
             _say(f"no ground truth in this data: the {name!r} row is left out")
@@ -371,7 +371,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                     traces.setdefault(name, {})[split] = trace
             for world in worlds:
                 clock.seed_index = world.index
-                locate_nees(name, world, estimator, dict(sets)[(world.index, HELD_OUT)])
+                locate_nees(name, world, estimator, dict(sets), (world.index, HELD_OUT))
             continue
         for world, seed_rows in zip(worlds, rows):
             clock.seed_index = world.index
@@ -409,7 +409,7 @@ def _run_study(preset: str, out: Path, seed: int, n_seeds: int, data: str | None
                 results[world.index].setdefault(name, {})[split] = values
                 if trace is not None:
                     traces.setdefault(name, {})[split] = trace
-            locate_nees(name, world, estimator, dict(sets)[HELD_OUT])
+            locate_nees(name, world, estimator, dict(sets), HELD_OUT)
     r_tests = []  # the R test of each seed's held-out split, with the visible-face row's model and scale
     if VISIBLE_FACE_ROW in described and simulated:
         model = rows[0][VISIBLE_FACE_ROW].estimator.measurement
