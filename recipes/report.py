@@ -24,6 +24,7 @@ from tensordict import TensorDictBase  # noqa: E402
 from estimators import keys  # noqa: E402
 from estimators.equations import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
+from recipes.r_test import table_nees_by_aspect, table_r_test  # noqa: E402
 from recipes.protocol import CALIBRATION, CONTINUOUS, DETECTION_ROWS, HELD_OUT, HELD_OUT_CENTROID  # noqa: E402
 from recipes.paper import (NOT_RESOLVED, conclusions_table, headline_conclusions, markdown_table,  # noqa: E402
                            paper_comparison, per_seed, with_range)
@@ -216,49 +217,6 @@ def table_fitted(config: dict, seeds: list) -> str:
                          _fmt(turn["chosen"]) if "chosen" in turn else "–"])
     return markdown_table(["estimator", "data seed", "R position scale (train)",
                            "turn-rate candidates, rad/s (validation position RMSE)", "turn rate chosen, rad/s"], rows)
-
-
-R_TEST_FIELDS = [("count", "steps"), ("mean_radial", "mean radial (m)"), ("model_offset_radial", "model's offset radial (m)"),
-                 ("left_mean_radial", "left radial mean (m)"), ("mean_tangential", "mean tangential (m)"),
-                 ("std_radial", "std radial (m)"), ("left_std_radial", "left std radial (m)"),
-                 ("std_tangential", "std tangential (m)"), ("R_std_radial", "R std radial (m)"),
-                 ("model_R_std_radial", "model R std radial (m)"), ("R_std_tangential", "R std tangential (m)"),
-                 ("model_R_std_tangential", "model R std tangential (m)")]
-
-
-def _seed_mean(values: list, field: str):
-    numbers = [v[field] for v in values if v is not None and v.get(field) is not None]
-    return sum(numbers) / len(numbers) if numbers else None
-
-
-def table_nees_by_aspect(by_row: dict[str, list]) -> str:
-    """Per row and aspect bin: steps (summed over seeds), mean and median NEES and the share of
-    the sum (means over seeds); a last line per row with its overall mean, median and the 5%
-    largest values' share."""
-    rows = []
-    for name, seed_values in by_row.items():
-        seeds = [s for s in seed_values if s is not None]
-        for i, first in enumerate(seeds[0]["bins"]):
-            bins = [s["bins"][i] for s in seeds]
-            rows.append([name, first["aspect_deg"], str(sum(b["count"] for b in bins)),
-                         *(_fmt(_seed_mean(bins, field)) for field in ("mean", "median", "share"))])
-        rows.append([name, "all", "", _fmt(_seed_mean(seeds, "mean")), _fmt(_seed_mean(seeds, "median")),
-                     f"largest 5%: {_fmt(_seed_mean(seeds, 'top_5_percent_share'))}"])
-    return markdown_table(["estimator", "aspect (deg)", "steps", "mean NEES", "median NEES", "share of the sum"], rows)
-
-
-def table_r_test(per_seed: list[dict]) -> str:
-    """Per aspect bin: each :data:`R_TEST_FIELDS` value, the mean over seeds (steps: their sum)."""
-    rows = []
-    for i, first in enumerate(per_seed[0]["bins"]):
-        values = [seed["bins"][i] for seed in per_seed]
-        cells = []
-        for field, _ in R_TEST_FIELDS:
-            numbers = [v[field] for v in values if v.get(field) is not None]
-            total = sum(numbers) if field == "count" else (sum(numbers) / len(numbers) if numbers else None)
-            cells.append(str(int(total)) if field == "count" else _fmt(total))
-        rows.append([first["aspect_deg"], *cells])
-    return markdown_table(["aspect (deg)", *(label for _, label in R_TEST_FIELDS)], rows)
 
 
 def table_data(data: dict) -> str:
