@@ -221,7 +221,8 @@ def object_detections(rng, sensor_id, ego: EgoAtScan, obj: ObjectsAtScan, model:
     edge = np.minimum(edge, 3)
     hl, hw = half_l[pair], half_w[pair]
     bx, by = _face_points(rng, edge, hl, hw, sbx[pair], sby[pair], model)
-    # Wheels: side-edge points near an axle (wheelbase 0.6 L) spin: micro-Doppler.
+    # Wheels: side-face points near an axle (wheelbase 0.6 L) spin: micro-Doppler (an interior
+    # point on a side face's pick is a wheel only within half a metre of that side).
     axle = 0.3 * obj.length[pair]
     wheel = (edge >= 2) & (np.abs(np.abs(by) - hw) < 0.5) & (np.minimum(np.abs(bx - axle), np.abs(bx + axle)) < model.wheel_half_window)
     wheel &= np.isin(obj.label[pair], _WHEELED)

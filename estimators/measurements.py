@@ -410,8 +410,8 @@ class VisibleFaceDetection(RadarDetection):
     def initial_state(self, z, R, context):
         point, cov = super().initial_state(z, R, context)
         centre, cov = self.face.initial_state(point, cov, context)
-        u = RadarDetection._line_of_sight(centre, context[SENSOR_POSE])
-        along = torch.stack([u[0] / u[3], u[1] / u[3]], -1)
+        dx, dy, _, distance = self._line_of_sight(centre, context[SENSOR_POSE])
+        along = torch.stack([dx, dy], -1) / distance[..., None]  # the line of sight
         spread = self.offset_variance * along[..., :, None] * along[..., None, :]
         return centre, cov + torch.nn.functional.pad(spread, (0, 2, 0, 2))
 

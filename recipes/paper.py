@@ -66,7 +66,8 @@ def load_paper_tables() -> dict:
     return json.loads(TABLES_FILE.read_text(encoding="utf-8"))
 
 
-def _fmt(value: float | None) -> str:
+def four_digits(value: float | None) -> str:
+    """A number of the report: four significant digits ("–" where it is missing)."""
     return "–" if value is None else f"{value:.4g}"
 
 
@@ -136,7 +137,7 @@ def with_range(mean: float | None, values: list[float | None], fmt: Callable[[fl
         >>> with_range(1.5, [1.0, 2.0]), with_range(1.5, [1.5]), with_range(None, [1.0, None])
         ('1.5 [1, 2]', '1.5', '–')
     """
-    fmt = fmt or _fmt
+    fmt = fmt or four_digits
     if mean is None or len(values) < 2 or any(v is None for v in values):
         return fmt(mean)
     return f"{fmt(mean)} [{fmt(min(values))}, {fmt(max(values))}]"
@@ -199,7 +200,7 @@ def _comparison_table(paper: _Numbers, study: _Numbers, paper_split: str) -> str
 def _sides(results: dict, scenes: dict[str, str] | None) -> tuple[_Numbers, _Numbers]:
     tables = load_paper_tables()
     paper_splits = {HELD_OUT: HELD_OUT, **{scene: scene for scene in DEFAULT_SCENES}}
-    return _Numbers(tables["results"], paper_splits, _fmt_paper), _Numbers(results, _study_splits(scenes), _fmt)
+    return _Numbers(tables["results"], paper_splits, _fmt_paper), _Numbers(results, _study_splits(scenes), four_digits)
 
 
 def paper_comparison(results: dict, scenes: dict[str, str] | None = None) -> str:

@@ -38,20 +38,20 @@ from estimators.metrics import mahalanobis
 from estimators.rollout import rollout
 from recipes.motion_fit import MIN_SPEED  # the speed above which the heading is defined
 from recipes.noise_fit import known_truth
-from recipes.paper import markdown_table
+from recipes.paper import four_digits, markdown_table
 
 ASPECT_BINS = (0, 30, 60, 90, 120, 150, 180)  # degrees
 
 
-def _sight(truth: Tensor, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _sight(truth: Tensor, pose: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per step: the aspect (degrees, the angle between the line of sight and the heading), the
-    line of sight ``u`` and the range, from the true state ``[..., 6]`` and the sensor pose."""
+    line of sight ``u``, the range and the speed, from the true state ``[..., 6]`` and the sensor pose."""
     sight = truth[..., :2] - pose[..., :2]
     distance = torch.linalg.vector_norm(sight, dim=-1)
     u = sight / distance.clamp_min(torch.finfo(sight.dtype).tiny)[..., None]
     speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
     heading = truth[..., 2:4] / speed.clamp_min(torch.finfo(sight.dtype).tiny)[..., None]
-    return torch.rad2deg(torch.acos((u * heading).sum(-1).clamp(-1, 1))), u, distance
+    return torch.rad2deg(torch.acos((u * heading).sum(-1).clamp(-1, 1))), u, distance, speed
 
 
 @torch.no_grad()
@@ -67,9 +67,8 @@ def nees_by_aspect(estimator, batches: Iterable[TensorDictBase]) -> dict:
         truth = batch.get(keys.TARGET_STATE).double()
         error = (truth - out.get(keys.POSTERIOR_STATE).double())[..., :4]
         nees, _, ok = mahalanobis(error, out.get(keys.POSTERIOR_COVARIANCE).double()[..., :4, :4])
-        speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
+        aspect, _, _, speed = _sight(truth, batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double())
         use = batch.get(keys.STEP_MASK) & known_truth(batch, 4) & (speed >= MIN_SPEED) & ok
-        aspect, _, _ = _sight(truth, batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double())
         aspects.append(aspect[use])
         values.append(nees[use])
     aspect, nees = torch.cat(aspects), torch.cat(values)
@@ -98,11 +97,10 @@ def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float
         fused_z, fused_R, any_point = fused_measurement(z, R, mask)
         truth = batch.get(keys.TARGET_STATE).double()
         known = any_point & known_truth(batch, 4)
-        speed = torch.linalg.vector_norm(truth[..., 2:4], dim=-1)
         if keys.MEASUREMENT_SENSOR_POSE not in batch.keys(True):
             raise ValueError(f"aspect_table: the batches need {keys.MEASUREMENT_SENSOR_POSE!r} (the line of sight)")
         pose = batch.get(keys.MEASUREMENT_SENSOR_POSE)[..., 0, :].double()  # a step is one scan of one sensor
-        aspect, u, distance = _sight(truth, pose)
+        aspect, u, distance, speed = _sight(truth, pose)
         use = known & (speed >= MIN_SPEED) & (distance > 0)
         u = u[use]
         frame = torch.stack([u, torch.stack([-u[:, 1], u[:, 0]], -1)], -2)  # rows: radial, tangential
@@ -139,10 +137,6 @@ def aspect_table(batches: Iterable[TensorDictBase], model, position_scale: float
 
 # ---- The report's tables of both (means over seeds) ----
 
-def _fmt(value) -> str:
-    return "–" if value is None else f"{value:.4g}"
-
-
 R_TEST_FIELDS = [("count", "steps"), ("mean_radial", "mean radial (m)"), ("model_offset_radial", "model's offset radial (m)"),
                  ("left_mean_radial", "left radial mean (m)"), ("mean_tangential", "mean tangential (m)"),
                  ("std_radial", "std radial (m)"), ("left_std_radial", "left std radial (m)"),
@@ -166,9 +160,9 @@ def table_nees_by_aspect(by_row: dict[str, list]) -> str:
         for i, first in enumerate(seeds[0]["bins"]):
             bins = [s["bins"][i] for s in seeds]
             rows.append([name, first["aspect_deg"], str(sum(b["count"] for b in bins)),
-                         *(_fmt(_seed_mean(bins, field)) for field in ("mean", "median", "share"))])
-        rows.append([name, "all", "", _fmt(_seed_mean(seeds, "mean")), _fmt(_seed_mean(seeds, "median")),
-                     f"largest 5%: {_fmt(_seed_mean(seeds, 'top_5_percent_share'))}"])
+                         *(four_digits(_seed_mean(bins, field)) for field in ("mean", "median", "share"))])
+        rows.append([name, "all", "", four_digits(_seed_mean(seeds, "mean")), four_digits(_seed_mean(seeds, "median")),
+                     f"largest 5%: {four_digits(_seed_mean(seeds, 'top_5_percent_share'))}"])
     return markdown_table(["estimator", "aspect (deg)", "steps", "mean NEES", "median NEES", "share of the sum"], rows)
 
 
@@ -177,10 +171,7 @@ def table_r_test(per_seed: list[dict]) -> str:
     rows = []
     for i, first in enumerate(per_seed[0]["bins"]):
         values = [seed["bins"][i] for seed in per_seed]
-        cells = []
-        for field, _ in R_TEST_FIELDS:
-            numbers = [v[field] for v in values if v.get(field) is not None]
-            total = sum(numbers) if field == "count" else (sum(numbers) / len(numbers) if numbers else None)
-            cells.append(str(int(total)) if field == "count" else _fmt(total))
+        cells = [str(sum(v["count"] for v in values)) if field == "count" else four_digits(_seed_mean(values, field))
+                 for field, _ in R_TEST_FIELDS]
         rows.append([first["aspect_deg"], *cells])
     return markdown_table(["aspect (deg)", *(label for _, label in R_TEST_FIELDS)], rows)

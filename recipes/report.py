@@ -26,8 +26,8 @@ from estimators.equations import fused_measurement  # noqa: E402
 from estimators.metrics import PV, EstimationMetrics, chi2_interval, mahalanobis  # noqa: E402
 from recipes.r_test import table_nees_by_aspect, table_r_test  # noqa: E402
 from recipes.protocol import CALIBRATION, CONTINUOUS, DETECTION_ROWS, HELD_OUT, HELD_OUT_CENTROID  # noqa: E402
-from recipes.paper import (NOT_RESOLVED, conclusions_table, headline_conclusions, markdown_table,  # noqa: E402
-                           paper_comparison, per_seed, with_range)
+from recipes.paper import (NOT_RESOLVED, conclusions_table, four_digits, headline_conclusions,  # noqa: E402
+                           markdown_table, paper_comparison, per_seed, with_range)
 
 PAPER_PAIR = ("KalmanNet", "IMM")
 COMPONENTS = keys.STATE_NAMES
@@ -65,10 +65,6 @@ def scene_traces(parts: list[dict[str, torch.Tensor]], metric: EstimationMetrics
     for name, trace in metric.traces().items():
         arrays[name] = trace.numpy()[order]
     return arrays
-
-
-def _fmt(value) -> str:
-    return "–" if value is None else f"{value:.4g}"
 
 
 def _get(results: dict, name: str, split: str, field: str):
@@ -195,7 +191,7 @@ def table_training(trained: dict) -> str:
         for run in info.get("seeds", [info]):
             after = run["best_epoch"] + 1 > run["epochs_run"] / 3
             rows.append([name, str(run.get("data_seed", "–")), str(run.get("init_seed", "–")), str(info["targets"]),
-                         *(_fmt(v) if isinstance(v := run.get(f), float) else str(v) for f, _ in fields),
+                         *(four_digits(v) if isinstance(v := run.get(f), float) else str(v) for f, _ in fields),
                          "yes" if after else "no", str(info["max_epochs"]), str(info["patience"])])
     header = ["estimator", "data seed", "init seed", "targets", *(label for _, label in fields),
               "best after the first third", "max epochs", "patience"]
@@ -211,10 +207,10 @@ def table_fitted(config: dict, seeds: list) -> str:
         for i, seed in enumerate(seeds):
             scale = (scales.get(name) or [None] * len(seeds))[i]
             turn = (turns.get(name) or [None] * len(seeds))[i] or {}
-            candidates = ", ".join(f"{c:g} ({_fmt(r)} m)" for c, r in zip(turn.get("candidates", []),
+            candidates = ", ".join(f"{c:g} ({four_digits(r)} m)" for c, r in zip(turn.get("candidates", []),
                                                                          turn.get("validation_position_rmse", [])))
-            rows.append([name, str(seed), _fmt(scale) if scale is not None else "–", candidates or "–",
-                         _fmt(turn["chosen"]) if "chosen" in turn else "–"])
+            rows.append([name, str(seed), four_digits(scale) if scale is not None else "–", candidates or "–",
+                         four_digits(turn["chosen"]) if "chosen" in turn else "–"])
     return markdown_table(["estimator", "data seed", "R position scale (train)",
                            "turn-rate candidates, rad/s (validation position RMSE)", "turn rate chosen, rad/s"], rows)
 

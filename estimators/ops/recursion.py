@@ -7,8 +7,9 @@ time. Its autograd formula, registered here, is the operator ``imm_recursion_bac
 adjoint recursion, run backwards over each track, recomputing each step's mixture and
 update from the forward's outputs, gives the gradients of the Markov matrix, the start
 probabilities, the fused measurement, the start estimates, the process noise, the carried
-state and, where asked (a learnable turn rate), the transition matrices. The tests compare every output and every gradient with the torch recursion, and
-``torch.library.opcheck`` checks the operator.
+state and, where asked (a learnable turn rate), the transition matrices. The tests compare
+every output and every gradient with the torch recursion, and ``torch.library.opcheck``
+checks the operator.
 
 Example:
     >>> from estimators.ops import recursion as ops_recursion

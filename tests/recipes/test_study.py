@@ -7,7 +7,8 @@ import re
 import pyarrow.parquet as pq
 import pytest
 
-from recipes.report import ALL_FIELDS, COMPONENTS, CONSISTENCY_FIELDS, HELD_OUT_FIELDS, _fmt
+from recipes.paper import four_digits
+from recipes.report import ALL_FIELDS, COMPONENTS, CONSISTENCY_FIELDS, HELD_OUT_FIELDS
 from recipes.protocol import INIT_SEED_OFFSET, PRESETS
 from recipes.study import run_study
 
@@ -50,8 +51,8 @@ def _cell(entry: dict, field: str) -> str:
     """How the report prints one metric of two or more seeds: mean [min, max]."""
     values = entry[f"{field}_per_seed"]
     if entry.get(field) is None or None in values:
-        return _fmt(entry.get(field))
-    return f"{_fmt(entry[field])} [{_fmt(min(values))}, {_fmt(max(values))}]"
+        return four_digits(entry.get(field))
+    return f"{four_digits(entry[field])} [{four_digits(min(values))}, {four_digits(max(values))}]"
 
 
 def _check_cell(cell: str, entry: dict, field: str) -> None:
@@ -63,7 +64,7 @@ def _check_cell(cell: str, entry: dict, field: str) -> None:
     assert match, (cell, field)
     mean, low, high = match.groups()
     values = entry[f"{field}_per_seed"]
-    assert (mean, low, high) == (_fmt(entry[field]), _fmt(min(values)), _fmt(max(values))), (cell, field)
+    assert (mean, low, high) == (four_digits(entry[field]), four_digits(min(values)), four_digits(max(values))), (cell, field)
 
 
 def test_report_has_the_three_tables_and_the_figures(two_runs):
