@@ -9,6 +9,7 @@ import pytest
 import datamodules
 import estimators
 import recipes
+import tracking
 
 
 def _has_examples(name: str) -> bool:
@@ -17,10 +18,11 @@ def _has_examples(name: str) -> bool:
     return any(not example.options.get(doctest.SKIP) for test in tests for example in test.examples)
 
 
+PACKAGES = (estimators, datamodules, recipes, tracking)
 MODULES = sorted(
     name
-    for package in (estimators, datamodules, recipes)
-    for name in (f"{package.__name__}.{info.name}" for info in pkgutil.iter_modules(package.__path__))
+    for package in PACKAGES
+    for name in (package.__name__, *(f"{package.__name__}.{info.name}" for info in pkgutil.iter_modules(package.__path__)))
     if _has_examples(name)
 )
 

@@ -12,7 +12,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("estimators", "datamodules", "recipes")
+PACKAGES = ("estimators", "datamodules", "recipes", "tracking")
 
 
 def project_modules() -> dict[str, Path]:
