@@ -1,14 +1,23 @@
-"""The tracking layer's scan: predict every track once, gate, associate (ms per scan).
+"""The tracking layer's scan, and the whole tracker per scan (ms), beside Stone Soup's.
 
 A scene of N targets (CV motion, KF or the 4-model IMM, the default (x, y, vx, vy) model) in
 a square whose side grows with √N (a constant density, as a radar's field of view fills), a
 detection per target and as many clutter points: per scan, ``tracking.predict_tracks``,
 ``tracking.gate`` (99% chi-square gate) with the grid pre-gate and, side by side in the same
 run, with every pair computed (the hand-written all-pairs gating a pipeline writes today),
-then ``tracking.gnn``. This is the path a tracker built on the layer takes; the filters'
-update after association is not part of it yet.
+then ``tracking.gnn``.
+
+Then the whole ``tracking.Tracker`` (the product's tracker: predict, gate, GNN or JPDA, update,
+M-of-N confirmation, deletion, births) on scans of N targets driving straight at 10 m/s in
+random directions, seen with probability 0.9, with Poisson(N) clutter points: its ms per scan
+and the mean GOSPA (c = 10 m, p = 2) of its confirmed tracks from scan 5 on. With
+``--stonesoup``, on the same scans: Stone Soup 1.9's ``MultiTargetTracker`` with the same
+logic (``tests/tracking/stonesoup_mirror.py``: confirmed at the 3rd update, confirmed tracks
+associated first, GNN of least Mahalanobis distance with a miss at the gate's, deletion after
+3 misses, 2 for a tentative track) beside ``Tracker`` with those settings, KF and IMM.
 
     python benchmarks/bench_tracking.py                       # N = 10, 100, 1000, 10000
+    python benchmarks/bench_tracking.py --stonesoup            # and Stone Soup at N = 10, 100
     python benchmarks/bench_tracking.py --sizes 100 --json out.json
 
 Prints a table and writes JSON (default benchmarks/results/tracking.json).
@@ -20,7 +29,7 @@ import argparse
 import math
 import platform
 import sys
-import time
+import time as time_module  # `time` is a scan's time stamp below
 from pathlib import Path
 
 import torch
@@ -28,9 +37,16 @@ from results_io import write_json  # a sibling module: the scripts run from benc
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from estimators import IMM, KalmanFilter, keys  # noqa: E402
-from tracking import gate, gnn, predict_tracks  # noqa: E402
+from estimators import ConstantVelocity  # noqa: E402
+from tracking import Tracker, gate, gnn, gospa, predict_tracks  # noqa: E402
+
+STONE_SOUP_LOGIC = dict(confirm_hits=3, confirm_window=None, max_misses=3, tentative_misses=2, confirmed_first=True,
+                        association="least_distance")
+NOISE_STD = torch.tensor([0.7, 0.7, 0.5, 0.5], dtype=torch.float64)
 
 DENSITY = 1e-3  # targets per m²: 10 targets in a 100 m square
+# The clutter's density in (x, y, vx, vy): N points per N / DENSITY m², velocities N(0, 10²) per axis.
+JPDA_SETTINGS = dict(association="jpda", detection_probability=0.9, clutter_density=DENSITY / (2 * math.pi * 10**2))
 
 
 def scene(n: int, estimator, generator: torch.Generator):
@@ -51,12 +67,59 @@ def scene(n: int, estimator, generator: torch.Generator):
     return state, torch.tensor(dt), z, (torch.eye(4) * 0.25).expand(len(z), 4, 4)
 
 
+def tracker_scans(n: int, scans: int, seed: int, dt: float = 0.1) -> list:
+    """``(time, truth [N, 4], z [M, 4], R [M, 4, 4])`` per scan (float64)."""
+    generator = torch.Generator().manual_seed(seed)
+    side = math.sqrt(n / DENSITY)
+    position = torch.rand(n, 2, generator=generator, dtype=torch.float64) * side
+    heading = torch.rand(n, generator=generator, dtype=torch.float64) * 2 * math.pi
+    velocity = 10.0 * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+    out = []
+    for scan in range(scans):
+        position = position + velocity * dt
+        truth = torch.cat([position, velocity], -1)
+        seen = torch.rand(n, generator=generator, dtype=torch.float64) < 0.9
+        own = truth[seen] + torch.randn(int(seen.sum()), 4, generator=generator, dtype=torch.float64) * NOISE_STD
+        n_clutter = int(torch.poisson(torch.tensor(float(n)), generator=generator))
+        clutter = torch.cat([torch.rand(n_clutter, 2, generator=generator, dtype=torch.float64) * side,
+                             torch.randn(n_clutter, 2, generator=generator, dtype=torch.float64) * 10], -1)
+        z = torch.cat([own, clutter])
+        out.append((scan * dt, truth, z, torch.diag(NOISE_STD**2).expand(len(z), 4, 4)))
+    return out
+
+
+def run_tracker(step, scans: list, positions) -> dict:
+    """ms per scan (from scan 5 on) and mean GOSPA of the confirmed tracks (from scan 5 on)."""
+    seconds, errors = [], []
+    for scan, (time, truth, z, R) in enumerate(scans):
+        start = time_module.perf_counter()
+        tracks = step(time, z, R)
+        elapsed = time_module.perf_counter() - start
+        if scan >= 5:
+            seconds.append(elapsed)
+            errors.append(gospa(truth[:, :2], positions(tracks), c=10.0)["gospa"])
+    return {"ms_per_scan": 1000 * sum(seconds) / len(seconds), "gospa": sum(errors) / len(errors)}
+
+
+def ours(estimator, settings: dict):
+    tracker, holder = Tracker(estimator, **settings), {"tracks": None}
+
+    def step(time, z, R):
+        holder["tracks"] = tracker.step(holder["tracks"], time, z, R)
+        return holder["tracks"]
+    return step
+
+
+def confirmed_positions(tracks):
+    return tracks.select(tracks.confirmed).position
+
+
 def best_ms(repeats: int, run) -> float:
     best = math.inf
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time_module.perf_counter()
         run()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time_module.perf_counter() - start)
     return 1000 * best
 
 
@@ -66,6 +129,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure; the best is kept")
     parser.add_argument("--all-pairs-limit", type=int, default=1000,
                         help="largest N at which the all-pairs gating is also timed (its memory grows as N²)")
+    parser.add_argument("--scans", type=int, default=25, help="scans per tracker run")
+    parser.add_argument("--stonesoup", action="store_true", help="also run Stone Soup's tracker on the same scans")
+    parser.add_argument("--stonesoup-sizes", type=int, nargs="+", default=[10, 100], help="N for the Stone Soup runs")
+    parser.add_argument("--stonesoup-scans", type=int, default=12, help="scans per Stone Soup run")
     parser.add_argument("--json", default=str(Path(__file__).parent / "results" / "tracking.json"), help="output file")
     args = parser.parse_args()
     torch.set_num_threads(min(2, torch.get_num_threads()))
@@ -89,8 +156,42 @@ def main() -> None:
                   f"gate {row['gate_ms']:8.2f} ms (all pairs {row.get('gate_all_pairs_ms', float('nan')):9.2f} ms, "
                   f"{row.get('pre_gate_speedup', float('nan')):6.1f}x)  gnn {row['gnn_ms']:7.2f} ms  "
                   f"scan {row['scan_ms']:8.2f} ms", flush=True)
+    trackers = []
+    for n in args.sizes:
+        scans = tracker_scans(n, args.scans, seed=n)
+        for name, estimator in (("KF", KalmanFilter(ConstantVelocity(2.0)).double()), ("IMM-4", IMM().double())):
+            gnn_row = None
+            for association, settings in (("GNN", {}), ("JPDA", JPDA_SETTINGS)):
+                row = {"tracker": f"Tracker {name}, {association}", "targets": n,
+                       **run_tracker(ours(estimator, settings), scans, confirmed_positions)}
+                gnn_row = gnn_row or row
+                row["time_over_gnn"] = row["ms_per_scan"] / gnn_row["ms_per_scan"]
+                trackers.append(row)
+                print(f"{row['tracker']:28s} N={n:6d}  {row['ms_per_scan']:9.2f} ms per scan ({row['time_over_gnn']:.2f}x "
+                      f"the GNN's)  GOSPA {row['gospa']:7.3f}", flush=True)
+    if args.stonesoup:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
+        from stonesoup_mirror import positions, stone_soup_tracker
+
+        for n in args.stonesoup_sizes:
+            scans = tracker_scans(n, args.stonesoup_scans, seed=n)
+            theirs = stone_soup_tracker(ConstantVelocity(2.0), [(t, z, R) for t, _, z, R in scans], gate_probability=0.99,
+                                        confirm_hits=3, max_misses=3, tentative_misses=2, initial_acceleration_std=3.0)
+            stone = run_tracker(lambda time, z, R: next(theirs)[1], scans, positions)
+            results = {"Stone Soup KF": stone}
+            for name, estimator in (("KF", KalmanFilter(ConstantVelocity(2.0)).double()), ("IMM-4", IMM().double())):
+                results[f"Tracker {name}, Stone Soup's logic"] = run_tracker(ours(estimator, STONE_SOUP_LOGIC), scans,
+                                                                              confirmed_positions)
+            for name, result in results.items():
+                row = {"tracker": name, "targets": n, **result,
+                       "speedup_over_stone_soup": stone["ms_per_scan"] / result["ms_per_scan"],
+                       "gospa_over_stone_soup": result["gospa"] / stone["gospa"]}
+                trackers.append(row)
+                print(f"{name:36s} N={n:6d}  {row['ms_per_scan']:9.2f} ms per scan ({row['speedup_over_stone_soup']:7.1f}x "
+                      f"Stone Soup's)  GOSPA {row['gospa']:7.3f} ({row['gospa_over_stone_soup']:.4f} of Stone Soup's)",
+                      flush=True)
     write_json(args.json, {"machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                           "torch": torch.__version__, "rows": rows})
+                           "torch": torch.__version__, "rows": rows, "trackers": trackers})
 
 
 if __name__ == "__main__":

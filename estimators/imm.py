@@ -198,8 +198,18 @@ class IMM(Estimator):
             c_bar = torch.where(starts, c_bar, pred_c_bar)
             states = torch.where(starts[..., None], states, pred_states)
             covs = torch.where(starts[..., None, None], covs, pred_covs)
+        return self.update(c_bar, states, covs, z, R, mask & ~(used & is_init[..., None]), context)
+
+    def update(self, c_bar: Tensor, states: Tensor, covs: Tensor, z: Tensor, R: Tensor, updates: Tensor,
+               context: dict) -> dict:
+        """The step's second half on its own: from the predicted mode probabilities ``c̄ [*B, r]``
+        and modes ``states [*B, r, 6]``, ``covs [*B, r, 6, 6]``, each point where ``updates
+        [*B, P]`` in turn (``z [*B, P, n]``, ``R``, ``context`` entries ``[*B, P, k]``); the
+        schema's outputs and the IMM's state. A tracker calls it after gating on the prior,
+        without mixing and predicting again."""
+        r, dtype, batch = len(self.models), z.dtype, z.shape[:-2]
+        measurement = self.measurement
         prior_state, prior_cov = eq.combine(c_bar, states, covs)
-        updates = mask & ~(used & is_init[..., None])
         log_weights = c_bar.clamp_min(torch.finfo(dtype).tiny).log()
         over_modes = lambda t: t.unsqueeze(-2).expand(*t.shape[:-1], r, t.shape[-1])  # noqa: E731
         residuals, innovation_covs, log_likelihoods = [], [], []
@@ -232,5 +242,5 @@ class IMM(Estimator):
 
 
 # The kernel (estimators/kernels/filters.cpp) and the whole-sequence form (estimators/dense.py) compute these equations.
-backends.register(IMM, ("step", "mix_and_predict"))
+backends.register(IMM, ("step", "update", "mix_and_predict"))
 IMM.whole_sequence_class = IMM

@@ -140,17 +140,24 @@ class KalmanFilter(Estimator):
             predicted_x, predicted_P = self.predicted_moments(state, safe_dt)
             starts = is_init[..., None]
             x, P = torch.where(starts, x, predicted_x), torch.where(starts[..., None], P, predicted_P)
-        prior_state, prior_cov = x, P
-        updates = mask & ~(used & is_init[..., None])
+        return self.update(x, P, z, R, mask & ~(used & is_init[..., None]), context)
+
+    def update(self, state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, updates: Tensor, context: dict) -> dict:
+        """The step's second half on its own: from the prior ``state [*B, 6]``, ``covariance
+        [*B, 6, 6]``, each point where ``updates [*B, P]`` in turn (``z [*B, P, n]``, ``R``,
+        ``context`` entries ``[*B, P, k]``); the schema's outputs. A tracker calls it after
+        gating on the prior, without predicting again."""
+        prior_state, prior_cov = state, covariance
         residuals, covariances, log_likelihoods = [], [], []
         for point in range(z.shape[-2]):
-            out = eq.measurement_update(x, P, z[..., point, :], R[..., point, :, :], updates[..., point], self.measurement,
-                                        {k: v[..., point, :] for k, v in context.items()}, self.sigma_points)
-            x, P = out["state"], out["covariance"]
+            out = eq.measurement_update(state, covariance, z[..., point, :], R[..., point, :, :], updates[..., point],
+                                        self.measurement, {k: v[..., point, :] for k, v in context.items()},
+                                        self.sigma_points)
+            state, covariance = out["state"], out["covariance"]
             residuals.append(out["residual"])
             covariances.append(out["innovation_covariance"])
             log_likelihoods.append(out["log_likelihood"])
-        return schema_outputs(prior_state, prior_cov, x, P, residuals, covariances, log_likelihoods, updates)
+        return schema_outputs(prior_state, prior_cov, state, covariance, residuals, covariances, log_likelihoods, updates)
 
 
 class UnscentedKalmanFilter(KalmanFilter):
@@ -196,5 +203,5 @@ class UnscentedKalmanFilter(KalmanFilter):
 
 
 # The kernel (estimators/kernels/filters.cpp) and the whole-sequence form (estimators/dense.py) compute these equations.
-backends.register(KalmanFilter, ("step", "initial_moments", "predicted_moments"))
+backends.register(KalmanFilter, ("step", "update", "initial_moments", "predicted_moments"))
 KalmanFilter.whole_sequence_class = KalmanFilter

@@ -7,6 +7,11 @@
   moment-matched mixture), after a coarse grid pre-gate that keeps the work near O(N + M).
 * :func:`~tracking.association.gnn`: global nearest neighbour, an optimal assignment per
   connected component of the gate graph.
+* :func:`~tracking.updates.update_tracks`: each track updated from that prior with the detection
+  it was assigned (the filter's own ``update``, no second prediction); :func:`~tracking.updates.start_tracks`.
+* :func:`~tracking.probabilistic.probabilistic_update`: PDA and JPDA, for the KF and the IMM.
+* :class:`~tracking.tracker.Tracker`: the scan loop with M-of-N confirmation, deletion after
+  misses, births from unassigned detections and stable ids.
 * :func:`~tracking.metrics.gospa` and :func:`~tracking.metrics.ospa`: the multi-target errors.
 
 Example:
@@ -26,5 +31,9 @@ Example:
 from tracking.association import gnn
 from tracking.gating import Gate, gate, predict_tracks
 from tracking.metrics import gospa, ospa
+from tracking.probabilistic import probabilistic_update
+from tracking.tracker import Tracker, Tracks
+from tracking.updates import start_tracks, update_tracks
 
-__all__ = ["Gate", "gate", "gnn", "gospa", "ospa", "predict_tracks"]
+__all__ = ["Gate", "Tracker", "Tracks", "gate", "gnn", "gospa", "ospa", "predict_tracks", "probabilistic_update",
+           "start_tracks", "update_tracks"]

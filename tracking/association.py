@@ -26,12 +26,14 @@ from torch import Tensor
 from tracking.gating import Gate
 
 
-def gnn(pairs: Gate, n_tracks: int, n_detections: int, cost: Tensor | None = None) -> Tensor:
+def gnn(pairs: Gate, n_tracks: int, n_detections: int, cost: Tensor | None = None,
+        miss_cost: float | None = None) -> Tensor:
     """``[n_tracks]`` long: the detection each track is assigned, or -1.
 
-    Every gated pair may be assigned; among assignments, as many pairs as possible are made
-    first (a detection left unassigned while a gated track goes without would be the GNN's
-    "miss"), then the total cost is least.
+    Every gated pair may be assigned. Without ``miss_cost``, as many pairs as possible are
+    made first, then the total cost is least. With it, a track may also stay unassigned at
+    that cost, and the total is least (Stone Soup's ``GNNWith2DAssignment``: pass the pairs'
+    Mahalanobis distances ``√d²`` as ``cost`` and the gate's ``√γ`` as ``miss_cost``).
     """
     from scipy.optimize import linear_sum_assignment
     from scipy.sparse import coo_matrix
@@ -54,13 +56,21 @@ def gnn(pairs: Gate, n_tracks: int, n_detections: int, cost: Tensor | None = Non
     bonus = 2.0 * (np.abs(values).max() + 1.0) * max(n_tracks, 1)
     for group in np.split(order, bounds):
         if len(group) == 1:  # one candidate pair: nothing to compete for
-            assignment[track[group[0]]] = detection[group[0]]
+            if miss_cost is None or values[group[0]] < miss_cost:
+                assignment[track[group[0]]] = detection[group[0]]
             continue
         rows, row_index = np.unique(track[group], return_inverse=True)
         columns, column_index = np.unique(detection[group], return_inverse=True)
-        matrix = np.full((len(rows), len(columns)), bonus)  # an ungated cell: never better than no pair
-        matrix[row_index, column_index] = values[group] - bonus
-        chosen_rows, chosen_columns = linear_sum_assignment(matrix)
-        gated = matrix[chosen_rows, chosen_columns] < 0
+        if miss_cost is None:
+            matrix = np.full((len(rows), len(columns)), bonus)  # an ungated cell: never better than no pair
+            matrix[row_index, column_index] = values[group] - bonus
+            chosen_rows, chosen_columns = linear_sum_assignment(matrix)
+            gated = matrix[chosen_rows, chosen_columns] < 0
+        else:  # one column per track for its miss; an ungated cell is never chosen over it
+            matrix = np.full((len(rows), len(columns) + len(rows)), np.inf)
+            matrix[row_index, column_index] = values[group]
+            matrix[np.arange(len(rows)), len(columns) + np.arange(len(rows))] = miss_cost
+            chosen_rows, chosen_columns = linear_sum_assignment(matrix)
+            gated = chosen_columns < len(columns)
         assignment[rows[chosen_rows[gated]]] = columns[chosen_columns[gated]]
     return torch.as_tensor(assignment, device=pairs.track.device)

@@ -68,8 +68,8 @@ def predict_tracks(estimator, state, dt: Tensor) -> dict[str, Tensor]:
 @dataclass
 class Gate:
     """The pairs inside the gate: ``track [K]``, ``detection [K]`` (indices), ``distance [K]``
-    (``d²``), ``predicted [K, n]`` (``ẑ``), ``innovation_covariance [K, n, n]`` (``S``) and the
-    gate ``threshold`` (``γ``)."""
+    (``d²``), ``predicted [K, n]`` (``ẑ``), ``innovation_covariance [K, n, n]`` (``S``), the
+    gate ``threshold`` (``γ``) and its ``probability`` (``P_G``)."""
 
     track: Tensor
     detection: Tensor
@@ -77,6 +77,7 @@ class Gate:
     predicted: Tensor
     innovation_covariance: Tensor
     threshold: float
+    probability: float = 0.99
 
 
 def chi_square_quantile(probability: float, dof: int) -> float:
@@ -133,6 +134,20 @@ def _predicted_measurement(estimator, states: Tensor, covariances: Tensor, R: Te
     return predicted, eq.symmetrise((cov_weights[:, None] * spread).mT @ spread + R)
 
 
+def check_detections(measurement, z: Tensor, R: Tensor, context: dict) -> None:
+    """A clear error for a scan's detections that ``measurement`` cannot take: the shapes of
+    ``z [M, n]`` and ``R [M, n, n]``, a missing context entry, a NaN or inf."""
+    if z.ndim != 2 or z.shape[-1] != measurement.dim:
+        raise ValueError(f"detections: z must be [M, {measurement.dim}] ({', '.join(measurement.names)}), got {tuple(z.shape)}")
+    if R.shape != (*z.shape, z.shape[-1]):
+        raise ValueError(f"detections: R must be [M, {measurement.dim}, {measurement.dim}], got {tuple(R.shape)}")
+    missing = [k for k in measurement.context_keys if k not in context]
+    if missing:
+        raise ValueError(f"detections: {type(measurement).__name__} needs the context entries {missing} ([M, k] per detection)")
+    if not bool(torch.isfinite(z).all()):
+        raise ValueError(f"detections: z holds NaN or inf at detection(s) {torch.nonzero(~torch.isfinite(z).all(-1)).flatten().tolist()}")
+
+
 def gate(estimator, prediction: dict[str, Tensor], z: Tensor, R: Tensor, context: dict | None = None,
          probability: float = 0.99, pre_gate: bool = True, margin: float = 0.0) -> Gate:
     """The (track, detection) pairs inside the chi-square gate (module docstring).
@@ -151,21 +166,14 @@ def gate(estimator, prediction: dict[str, Tensor], z: Tensor, R: Tensor, context
     """
     measurement = estimator.measurement
     context = dict(context or {})
-    if z.ndim != 2 or z.shape[-1] != measurement.dim:
-        raise ValueError(f"gate: z must be [M, {measurement.dim}] ({', '.join(measurement.names)}), got {tuple(z.shape)}")
-    if R.shape != (*z.shape, z.shape[-1]):
-        raise ValueError(f"gate: R must be [M, {measurement.dim}, {measurement.dim}], got {tuple(R.shape)}")
-    missing = [k for k in measurement.context_keys if k not in context]
-    if missing:
-        raise ValueError(f"gate: {type(measurement).__name__} needs the context entries {missing} ([M, k] per detection)")
-    if not bool(torch.isfinite(z).all()):
-        raise ValueError(f"gate: z holds NaN or inf at detection(s) {torch.nonzero(~torch.isfinite(z).all(-1)).flatten().tolist()}")
+    check_detections(measurement, z, R, context)
     threshold = chi_square_quantile(probability, measurement.dim)
     states, covariances, weights = prediction["states"], prediction["covariances"], prediction["weights"]
     n_tracks, n_detections = states.shape[0], z.shape[0]
     empty = torch.zeros(0, dtype=torch.long, device=z.device)
     if n_tracks == 0 or n_detections == 0:
-        return Gate(empty, empty, z.new_zeros(0), z.new_zeros(0, z.shape[-1]), z.new_zeros(0, *R.shape[-2:]), threshold)
+        return Gate(empty, empty, z.new_zeros(0), z.new_zeros(0, z.shape[-1]), z.new_zeros(0, *R.shape[-2:]), threshold,
+                    probability)
     if pre_gate:
         start, start_covariance = measurement.initial_state(z, R, context)
         radius = (threshold * (_largest_eigenvalue(prediction["covariance"])
@@ -187,4 +195,4 @@ def gate(estimator, prediction: dict[str, Tensor], z: Tensor, R: Tensor, context
     whitened = torch.linalg.solve_triangular(torch.linalg.cholesky(S), residual.unsqueeze(-1), upper=False)
     distance = whitened.square().sum((-2, -1))
     inside = distance <= threshold
-    return Gate(track[inside], detection[inside], distance[inside], mixture[inside], S[inside], threshold)
+    return Gate(track[inside], detection[inside], distance[inside], mixture[inside], S[inside], threshold, probability)

@@ -39,6 +39,22 @@ def test_gnn_is_the_largest_matching_of_least_cost(seed):
     assert len({d for _, d in chosen}) == len(chosen)  # a detection goes to one track at most
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_gnn_with_a_miss_cost_is_the_least_total_cost(seed):
+    generator = torch.Generator().manual_seed(50 + seed)
+    n_tracks, n_detections, miss = 4, 4, 2.0
+    gated = torch.rand(n_tracks, n_detections, generator=generator) < 0.6
+    track, detection = torch.nonzero(gated, as_tuple=True)
+    distance = torch.rand(len(track), generator=generator) * 3
+    pairs = Gate(track, detection, distance, torch.zeros(len(track), 2), torch.eye(2).expand(len(track), 2, 2), 9.0)
+    assignment = gnn(pairs, n_tracks, n_detections, miss_cost=miss)
+    cost = {(int(t), int(d)): float(c) for t, d, c in zip(track, detection, distance)}
+    total = lambda m: sum(cost[p] for p in m) + miss * (n_tracks - len(m))  # noqa: E731
+    best = min(total(m) for m in _matchings(list(cost)))
+    chosen = [(t, int(d)) for t, d in enumerate(assignment) if d >= 0]
+    assert total(chosen) == pytest.approx(best)
+
+
 def _brute_gospa(x, y, c, p):
     best = math.inf
     for size in range(min(len(x), len(y)) + 1):
