@@ -66,6 +66,9 @@ INNOVATION_LOG_LIKELIHOOD = ("innovation", "log_likelihood")  # [*B, P] log N(nu
 # Which of the P updates happened: a masked point, or the point a track was initialised
 # from, has no innovation. NIS is computed over these only.
 INNOVATION_MASK = ("innovation", "mask")  # [*B, P] bool
+# A fixed-interval smoother's estimate from the whole sequence (rollout(..., smooth=True)).
+SMOOTHED_STATE = ("smoothed", "state")  # [*B, 6]
+SMOOTHED_COVARIANCE = ("smoothed", "covariance")  # [*B, 6, 6]
 
 # --- estimator-owned recurrent state (never on the module) -----------------------------
 IMM_PROBABILITIES = ("imm", "probabilities")  # [*B, r] mode probabilities mu after update

@@ -6,11 +6,12 @@ from collections.abc import Sequence
 
 from tensordict import TensorDictBase
 
+from estimators import keys
 from estimators.base import Estimator
 
 
 def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBase | None = None,
-            out_keys: Sequence | None = None) -> TensorDictBase:
+            out_keys: Sequence | None = None, smooth: bool = False) -> TensorDictBase:
     """Run ``estimator`` over the last batch dim of ``sequence`` and stack its outputs.
 
     Each step gets the step's inputs plus the estimator's ``state_keys`` from the previous
@@ -28,6 +29,9 @@ def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBas
         out_keys: the outputs wanted (default: all of the estimator's ``out_keys``); an
             estimator may skip the work of the others (KalmanNet's implied covariances,
             which a state loss does not read).
+        smooth: also the fixed-interval RTS smoother's ``("smoothed", "state" | "covariance")``
+            from the whole sequence (:func:`~estimators.smoothing.rts_smooth`; a Kalman filter
+            or its unscented form only).
 
     Returns:
         A tensordict ``[*B, T]`` with the wanted outputs.
@@ -48,4 +52,17 @@ def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBas
         unknown = [k for k in out_keys if k not in estimator.out_keys]
         if unknown:
             raise ValueError(f"out_keys: {type(estimator).__name__} does not write {unknown}; it writes {estimator.out_keys}")
-    return estimator.run_sequence(sequence, state, out_keys=out_keys)
+    if not smooth:
+        return estimator.run_sequence(sequence, state, out_keys=out_keys)
+    from estimators.kalman import KalmanFilter
+    from estimators.smoothing import rts_smooth
+
+    if not isinstance(estimator, KalmanFilter):
+        raise ValueError(f"rollout(smooth=True): {type(estimator).__name__} has no smoother; the RTS smoother is the "
+                         "KalmanFilter's (and UnscentedKalmanFilter's)")
+    needed = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE)
+    wanted = None if out_keys is None else list(dict.fromkeys([*out_keys, *needed]))
+    outputs = estimator.run_sequence(sequence, state, out_keys=wanted)
+    smoothed_state, smoothed_covariance = rts_smooth(estimator.motion, outputs, sequence)
+    outputs = outputs.set(keys.SMOOTHED_STATE, smoothed_state).set(keys.SMOOTHED_COVARIANCE, smoothed_covariance)
+    return outputs if out_keys is None else outputs.select(*out_keys, keys.SMOOTHED_STATE, keys.SMOOTHED_COVARIANCE)
