@@ -20,24 +20,14 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from bench_filters import scan_by_scan  # the pipeline's loop, the same as the KF/IMM benchmark's
-from results_io import write_json  # a sibling module: the scripts run from benchmarks/
+from results_io import best_of, write_json  # a sibling module: the scripts run from benchmarks/
 
 STEPS = 100
-
-
-def _best_of(repeats: int, run) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def ours(kind: str, seq, dtype, repeats: int) -> dict:
@@ -48,8 +38,8 @@ def ours(kind: str, seq, dtype, repeats: int) -> dict:
     seq = seq.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
     steps = [seq[:, t].select(*estimator.in_keys, strict=False).contiguous() for t in range(STEPS)]
     with torch.no_grad():
-        scan = _best_of(repeats, lambda: scan_by_scan(estimator, steps))
-        roll = _best_of(repeats, lambda: rollout(estimator, seq))
+        scan = best_of(repeats, lambda: scan_by_scan(estimator, steps))
+        roll = best_of(repeats, lambda: rollout(estimator, seq))
     n = seq.batch_size[0] * STEPS
     return {"scan_by_scan": n / scan, "rollout": n / roll}
 
@@ -114,7 +104,7 @@ def filterpy_rate(kind: str, seq, tracks: int) -> float:
                     if mask[b, t]:
                         f.update(z[b, t], R=R[b, t], p=pose[b, t])
 
-    seconds = _best_of(1, run)
+    seconds = best_of(1, run)
     return tracks * STEPS / seconds
 
 

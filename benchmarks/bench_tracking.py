@@ -14,7 +14,9 @@ and the mean GOSPA (c = 10 m, p = 2) of its confirmed tracks from scan 5 on. Wit
 ``--stonesoup``, on the same scans: Stone Soup 1.9's ``MultiTargetTracker`` with the same
 logic (``tests/tracking/stonesoup_mirror.py``: confirmed at the 3rd update, confirmed tracks
 associated first, GNN of least Mahalanobis distance with a miss at the gate's, deletion after
-3 misses, 2 for a tentative track) beside ``Tracker`` with those settings, KF and IMM.
+3 misses, 2 for a tentative track) beside ``Tracker`` with those settings, KF and IMM. And
+the tests' scene of eight crossing targets, three of them turning, on three seeds: the mean
+GOSPA of the tracker with a CV and a CA Kalman filter and with the IMM.
 
     python benchmarks/bench_tracking.py                       # N = 10, 100, 1000, 10000
     python benchmarks/bench_tracking.py --stonesoup            # and Stone Soup at N = 10, 100
@@ -33,7 +35,7 @@ import time as time_module  # `time` is a scan's time stamp below
 from pathlib import Path
 
 import torch
-from results_io import write_json  # a sibling module: the scripts run from benchmarks/
+from results_io import best_of, write_json  # a sibling module: the scripts run from benchmarks/
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from estimators import IMM, KalmanFilter, keys  # noqa: E402
@@ -115,12 +117,7 @@ def confirmed_positions(tracks):
 
 
 def best_ms(repeats: int, run) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        start = time_module.perf_counter()
-        run()
-        best = min(best, time_module.perf_counter() - start)
-    return 1000 * best
+    return 1000 * best_of(repeats, run)
 
 
 def main() -> None:
@@ -169,6 +166,14 @@ def main() -> None:
                 trackers.append(row)
                 print(f"{row['tracker']:28s} N={n:6d}  {row['ms_per_scan']:9.2f} ms per scan ({row['time_over_gnn']:.2f}x "
                       f"the GNN's)  GOSPA {row['gospa']:7.3f}", flush=True)
+    # Turning targets: the tests' crossing scene (8 targets, 3 turning at 0.2-0.3 rad/s, P_D 0.9, clutter).
+    from tests.tracking.test_tracker import _scenario as crossing_scene
+
+    turning = {}
+    for name, make in (("KF CV", lambda: KalmanFilter(ConstantVelocity(2.0))), ("KF CA", KalmanFilter), ("IMM-4", IMM)):
+        turning[name] = [run_tracker(ours(make().double(), {}), crossing_scene(seed, scans=80), confirmed_positions)["gospa"]
+                         for seed in range(3)]
+        print(f"turning targets, Tracker {name:6s}: mean GOSPA per seed {[round(g, 3) for g in turning[name]]}", flush=True)
     if args.stonesoup:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
         from stonesoup_mirror import positions, stone_soup_tracker
@@ -191,7 +196,8 @@ def main() -> None:
                       f"Stone Soup's)  GOSPA {row['gospa']:7.3f} ({row['gospa_over_stone_soup']:.4f} of Stone Soup's)",
                       flush=True)
     write_json(args.json, {"machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                           "torch": torch.__version__, "rows": rows, "trackers": trackers})
+                           "torch": torch.__version__, "rows": rows, "trackers": trackers,
+                           "turning_gospa_per_seed": turning})
 
 
 if __name__ == "__main__":

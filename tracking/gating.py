@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from estimators import IMM, KalmanFilter, keys
+from estimators import IMM, KalmanFilter
 from estimators import equations as eq
 
 
