@@ -46,6 +46,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 
 import torch
@@ -55,7 +56,7 @@ from estimators import IMM, KalmanFilter, keys
 from tracking.association import gnn
 from tracking.gating import check_detections, chi_square_quantile, gate, predict_tracks
 from tracking.probabilistic import probabilistic_update
-from tracking.updates import recurrent_state, start_tracks, update_tracks
+from tracking.updates import recurrent_state, start_tracks, update_tracks, with_measurement
 
 ASSOCIATIONS = ("most_pairs", "least_distance", "pda", "jpda")
 
@@ -112,12 +113,16 @@ class Tracker:
         detection_probability, clutter_density: ``P_D`` and ``λ`` (per unit of measurement
             space) of PDA and JPDA.
         pre_gate, margin: as :func:`~tracking.gating.gate`'s.
+        sensors: for several sensors, each one's measurement model by name; a scan then names
+            its sensor (:meth:`step`'s ``sensor``), and every track takes its detections in
+            the model of the scan's sensor, one state for all (scans in time order).
     """
 
     def __init__(self, estimator, gate_probability: float = 0.99, confirm_hits: int = 3, confirm_window: int | None = 5,
                  max_misses: int = 3, tentative_misses: int = 2, confirmed_first: bool = False,
                  association: str = "most_pairs", detection_probability: float | None = None,
-                 clutter_density: float | None = None, pre_gate: bool = True, margin: float = 0.0) -> None:
+                 clutter_density: float | None = None, pre_gate: bool = True, margin: float = 0.0,
+                 sensors: dict | None = None) -> None:
         if not isinstance(estimator, (KalmanFilter, IMM)):
             raise TypeError(f"Tracker: {type(estimator).__name__} has no Gaussian prior to gate with; expected a "
                             "KalmanFilter, an UnscentedKalmanFilter or an IMM")
@@ -139,6 +144,7 @@ class Tracker:
         self.confirm_hits, self.confirm_window, self.max_misses = confirm_hits, confirm_window, max_misses
         self.tentative_misses, self.confirmed_first, self.association = tentative_misses, bool(confirmed_first), association
         self.pre_gate, self.margin = pre_gate, float(margin)
+        self.sensors = {name: with_measurement(estimator, model) for name, model in (sensors or {}).items()}
 
     def _associate(self, prediction: dict, tracks: Tensor, z: Tensor, R: Tensor, context: dict,
                    detections: Tensor) -> Tensor:
@@ -191,9 +197,17 @@ class Tracker:
     def _hit_count(self, hits: Tensor) -> Tensor:
         return sum((hits >> bit) & 1 for bit in range(self.confirm_window))
 
-    def step(self, tracks: Tracks | None, time: float, z: Tensor, R: Tensor, context: dict | None = None) -> Tracks:
+    def step(self, tracks: Tracks | None, time: float, z: Tensor, R: Tensor, context: dict | None = None,
+             sensor: str | None = None) -> Tracks:
         """One scan at ``time`` (s) with detections ``z [M, n]``, ``R [M, n, n]`` (and the
-        measurement model's ``context`` entries ``[M, k]``): the tracks after it."""
+        measurement model's ``context`` entries ``[M, k]``), from ``sensor`` where the tracker
+        has several: the tracks after it."""
+        if self.sensors or sensor is not None:
+            if sensor not in self.sensors:
+                raise ValueError(f"Tracker.step: sensor {sensor!r} is not one of the tracker's sensors "
+                                 f"{sorted(self.sensors)}")
+            scan = replace_estimator(self, self.sensors[sensor])
+            return scan.step(tracks, time, z, R, context)
         context = dict(context or {})
         check_detections(self.estimator.measurement, z, R, context)
         tracks = self.empty(z) if tracks is None else tracks
@@ -263,3 +277,10 @@ class Tracker:
             age=torch.cat([survivors.age, ones]),
             confirmed=torch.cat([survivors.confirmed, torch.full((n_born,), self.confirm_hits <= 1, device=z.device)]),
             time=time, next_id=tracks.next_id + n_born)
+
+
+def replace_estimator(tracker: Tracker, estimator) -> Tracker:
+    """``tracker``'s settings with another view of its filter, and no sensors of its own."""
+    scan = copy.copy(tracker)
+    scan.estimator, scan.sensors = estimator, {}
+    return scan

@@ -14,6 +14,8 @@ Example:
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import Tensor
 
@@ -70,3 +72,13 @@ def update_tracks(estimator, prediction: dict[str, Tensor], z: Tensor, R: Tensor
         return estimator.update(prediction["states"][:, 0], prediction["covariances"][:, 0], points, noise, updates,
                                 point_context)
     raise TypeError(f"update_tracks: {type(estimator).__name__} is not a KalmanFilter, UnscentedKalmanFilter or IMM")
+
+
+def with_measurement(estimator, measurement):
+    """A view of ``estimator`` that takes ``measurement``'s detections: the same motion models,
+    parameters and settings (shared, not copied), another measurement model. ``estimator``
+    itself is left as it was."""
+    view = copy.copy(estimator)
+    view._modules = dict(estimator._modules)  # its own module table: the original keeps its model
+    view.set_measurement(measurement)
+    return view

@@ -145,3 +145,33 @@ def test_stone_soup_logic_gives_stone_soups_tracks():
         assert gospa(mine, positions(their_tracks), c=10.0)["gospa"] < 1e-6
         compared += len(mine)
     assert compared > 100  # the scans had confirmed tracks to compare
+
+
+def test_several_sensors_feed_one_state_each_in_its_own_model():
+    """A target seen in turn by a camera (position only) and a radar (range, azimuth, range
+    rate): one track, confirmed, on the truth; the filter given keeps its own model."""
+    from estimators import ConstantVelocity
+    from estimators.measurements import Position, RadarDetection
+
+    kf = KalmanFilter(ConstantVelocity(1.0)).double()
+    tracker = Tracker(kf, sensors={"camera": Position(), "radar": RadarDetection()})
+    generator = torch.Generator().manual_seed(0)
+    tracks, pose = None, torch.zeros(1, 3, dtype=torch.float64)
+    for scan in range(40):
+        time = 0.1 * scan
+        truth = torch.tensor([20.0 + 5.0 * time, 10.0 - 2.0 * time, 5.0, -2.0], dtype=torch.float64)
+        if scan % 2 == 0:
+            z = truth[None, :2] + 0.3 * torch.randn(1, 2, generator=generator, dtype=torch.float64)
+            tracks = tracker.step(tracks, time, z, torch.eye(2, dtype=torch.float64)[None] * 0.09, sensor="camera")
+        else:
+            clean = RadarDetection().h(torch.cat([truth, torch.zeros(2, dtype=torch.float64)])[None], {RadarDetection.context_keys[0]: pose})
+            noise_std = torch.tensor([0.2, 0.005, 0.1], dtype=torch.float64)
+            z = clean + noise_std * torch.randn(1, 3, generator=generator, dtype=torch.float64)
+            tracks = tracker.step(tracks, time, z, torch.diag(noise_std**2)[None], {RadarDetection.context_keys[0]: pose},
+                                  sensor="radar")
+    assert tracks.ids.tolist() == [0] and bool(tracks.confirmed[0])
+    error = tracks.state[keys.POSTERIOR_STATE][0, :4] - truth
+    assert float(error[:2].norm()) < 0.5 and float(error[2:].norm()) < 1.0
+    assert type(kf.measurement).__name__ == "PositionVelocity"  # the views did not change it
+    with pytest.raises(ValueError, match=r"sensor 'lidar' is not one of the tracker's sensors \['camera', 'radar'\]"):
+        tracker.step(tracks, 4.0, torch.zeros(1, 2), torch.eye(2)[None], sensor="lidar")
