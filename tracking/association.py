@@ -36,8 +36,6 @@ def gnn(pairs: Gate, n_tracks: int, n_detections: int, cost: Tensor | None = Non
     Mahalanobis distances ``√d²`` as ``cost`` and the gate's ``√γ`` as ``miss_cost``).
     """
     from scipy.optimize import linear_sum_assignment
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
     assignment = np.full(n_tracks, -1, dtype=np.int64)
     if len(pairs.track) == 0:
@@ -46,10 +44,7 @@ def gnn(pairs: Gate, n_tracks: int, n_detections: int, cost: Tensor | None = Non
     values = (pairs.distance if cost is None else cost).detach().double().cpu().numpy()
     if len(values) != len(track) or not np.isfinite(values).all():
         raise ValueError(f"gnn: cost must be one finite number per gated pair ({len(track)}), got {len(values)}")
-    # Components of the bipartite gate graph: tracks 0..N-1, detections N..N+M-1.
-    graph = coo_matrix((np.ones(len(track)), (track, n_tracks + detection)), shape=(n_tracks + n_detections,) * 2)
-    _, label = connected_components(graph, directed=False)
-    pair_label = label[track]
+    pair_label = pairs.components(n_tracks, n_detections)[track]
     order = np.argsort(pair_label, kind="stable")
     bounds = np.flatnonzero(np.diff(pair_label[order])) + 1
     # An assignment's every pair saves this much, so the most pairs come first, then the least cost.

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -78,6 +79,17 @@ class Gate:
     innovation_covariance: Tensor
     threshold: float
     probability: float = 0.99
+
+    def components(self, n_tracks: int, n_detections: int):
+        """The connected component of each track (``[:n_tracks]``) and each detection
+        (``[n_tracks:]``) in the bipartite graph of the pairs, as a numpy array: tracks that share
+        no candidate detection, directly or through others, never compete."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        track, detection = self.track.cpu().numpy(), self.detection.cpu().numpy()
+        graph = coo_matrix((np.ones(len(track)), (track, n_tracks + detection)), shape=(n_tracks + n_detections,) * 2)
+        return connected_components(graph, directed=False)[1]
 
 
 def chi_square_quantile(probability: float, dof: int) -> float:

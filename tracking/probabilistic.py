@@ -62,20 +62,16 @@ def association_probabilities(pairs: Gate, log_likelihood: Tensor, n_tracks: int
     log_miss = torch.full((n_tracks,), math.log1p(-detection_probability * gate_probability), dtype=dtype, device=device)
     log_pair = math.log(detection_probability) - math.log(clutter_density) + log_likelihood
     # Each track on its own (PDA; JPDA for a track that shares no detection).
-    total = torch.logaddexp(log_miss, torch.full_like(log_miss, -math.inf).scatter_reduce(
+    # A per-track shift that keeps the exponentials finite.
+    peak = torch.logaddexp(log_miss, torch.full_like(log_miss, -math.inf).scatter_reduce(
         0, pairs.track, log_pair, "amax", include_self=True))
-    peak = total  # a per-track shift that keeps the exponentials finite
     weight_sum = torch.exp(log_miss - peak).index_add(0, pairs.track, torch.exp(log_pair - peak[pairs.track]))
     miss = torch.exp(log_miss - peak) / weight_sum
     beta = torch.exp(log_pair - peak[pairs.track]) / weight_sum[pairs.track]
     if not joint or len(pairs.track) == 0:
         return miss, beta
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     track, detection = pairs.track.cpu().numpy(), pairs.detection.cpu().numpy()
-    graph = coo_matrix((np.ones(len(track)), (track, n_tracks + detection)), shape=(n_tracks + n_detections,) * 2)
-    _, label = connected_components(graph, directed=False)
+    label = pairs.components(n_tracks, n_detections)
     tracks_in = np.bincount(label[:n_tracks], minlength=label.max() + 1)
     shared = np.flatnonzero(tracks_in[label[track]] > 1)  # pairs of a group of several tracks
     if len(shared) == 0:
