@@ -294,6 +294,17 @@ def combine(weights: Tensor, means: Tensor, covariances: Tensor | None) -> tuple
     return mean, symmetrise((weights[..., None, None] * (covariances + spread.unsqueeze(-1) * spread.unsqueeze(-2))).sum(-3))
 
 
+def combine_measurements(measurement, weights: Tensor, predicted: Tensor,
+                         innovation_covariances: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`combine` of the modes' predicted measurements ``[*B, r, n]`` and innovation
+    covariances ``[*B, r, n, n]`` with ``weights [*B, r]``, angles taken relative to mode 0's
+    prediction (so a spread across ±π averages correctly): the mixture's ``ẑ`` and ``S``."""
+    mixture = predicted[..., 0, :] + (weights[..., None] * measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
+    spread = measurement.residual(predicted, mixture.unsqueeze(-2))
+    outer = innovation_covariances + spread.unsqueeze(-1) * spread.unsqueeze(-2)
+    return mixture, (weights[..., None, None] * outer).sum(-3)
+
+
 def point_information(z: Tensor, R: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """A step's points in information form: ``Σ R⁻¹ [*B, n, n]``, ``Σ R⁻¹ z [*B, n]`` over the
     real points (0 where none) and where any point was real."""

@@ -219,12 +219,9 @@ class IMM(Estimator):
                                         R[..., point, None, :, :].expand(*batch, r, *R.shape[-2:]),
                                         valid[..., None].expand(*batch, r), measurement,
                                         {k: over_modes(v[..., point, :]) for k, v in context.items()}, self.sigma_points)
-            weights, predicted = log_weights.exp(), out["predicted"]
-            # The mixture's predicted measurement, angles taken relative to mode 0's.
-            mixture = predicted[..., 0, :] + (weights[..., None] * measurement.residual(predicted, predicted[..., :1, :])).sum(-2)
-            spread = measurement.residual(predicted, mixture.unsqueeze(-2))
-            outer = out["innovation_covariance"] + spread.unsqueeze(-1) * spread.unsqueeze(-2)
-            innovation_covs.append((weights[..., None, None] * outer).sum(-3))
+            mixture, innovation_cov = eq.combine_measurements(measurement, log_weights.exp(), out["predicted"],
+                                                              out["innovation_covariance"])
+            innovation_covs.append(innovation_cov)
             residuals.append(torch.where(valid[..., None], measurement.residual(z[..., point, :], mixture), 0.0))
             log_weights, log_likelihood = eq.mode_probabilities(log_weights, out["log_likelihood"], valid)
             log_likelihoods.append(log_likelihood)

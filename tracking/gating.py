@@ -198,11 +198,7 @@ def gate(estimator, prediction: dict[str, Tensor], z: Tensor, R: Tensor, context
     over_modes = lambda t: t.unsqueeze(1).expand(t.shape[0], r, *t.shape[1:])  # noqa: E731
     predicted, S = _predicted_measurement(estimator, states[track], covariances[track], over_modes(R[detection]),
                                           {k: over_modes(v[detection]) for k, v in context.items()})
-    w = weights[track]
-    # The mixture's moments, angles relative to mode 0's prediction (as the IMM's update).
-    mixture = predicted[:, 0] + (w[..., None] * measurement.residual(predicted, predicted[:, :1])).sum(1)
-    spread = measurement.residual(predicted, mixture.unsqueeze(1))
-    S = (w[..., None, None] * (S + spread.unsqueeze(-1) * spread.unsqueeze(-2))).sum(1)
+    mixture, S = eq.combine_measurements(measurement, weights[track], predicted, S)  # as the IMM's update
     residual = measurement.residual(z[detection], mixture)
     whitened = torch.linalg.solve_triangular(torch.linalg.cholesky(S), residual.unsqueeze(-1), upper=False)
     distance = whitened.square().sum((-2, -1))
