@@ -10,7 +10,8 @@ each filter:
   measurement model's Jacobian at the prior: an EKF for a nonlinear model) or
   :func:`unscented_update` (:class:`SigmaPoints` through ``h``);
 * the IMM's mode probabilities follow from the updates' log-likelihoods
-  (:func:`mode_probabilities`) and its mixture is moment matched (:func:`combine`).
+  (:func:`mode_probabilities`) and its mixture is moment matched (:func:`combine`; its
+  predicted measurement and innovation covariance, angles wrapped, :func:`combine_measurements`).
 
 The whole-sequence forms (:mod:`estimators.dense`) take one shortcut: with ``H = [I₄ 0]`` and
 independent points, one update with the step's points fused (:func:`fused_measurement`,
