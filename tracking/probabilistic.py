@@ -144,35 +144,27 @@ def probabilistic_update(estimator, prediction: dict[str, Tensor], z: Tensor, R:
     ``("association", "pairs")`` (``β [K]``)."""
     context = dict(context or {})
     n = prediction["states"].shape[0]
-    per_pair = {k: v[pairs.track] for k, v in prediction.items()}
-    updated = update_tracks(estimator, per_pair, z, R, context, pairs.detection) if len(pairs.track) else None
-    log_likelihood = (updated[keys.INNOVATION_LOG_LIKELIHOOD][:, 0] if updated is not None
-                      else prediction["state"].new_zeros(0))
-    miss, beta = association_probabilities(pairs, log_likelihood, n, len(z), detection_probability, clutter_density,
-                                           pairs.probability, joint)
-    every = torch.arange(n, device=miss.device)
-    group = torch.cat([every, pairs.track])
+    # The hypotheses: each track's miss (its prior), then each gated pair's update (none: no rows).
+    updated = update_tracks(estimator, {k: v[pairs.track] for k, v in prediction.items()}, z, R, context, pairs.detection)
+    miss, beta = association_probabilities(pairs, updated[keys.INNOVATION_LOG_LIKELIHOOD][:, 0], n, len(z),
+                                           detection_probability, clutter_density, pairs.probability, joint)
+    weights, group = torch.cat([miss, beta]), torch.cat([torch.arange(n, device=miss.device), pairs.track])
     if isinstance(estimator, IMM):
         r = prediction["states"].shape[1]
-        mode_probabilities = torch.cat([prediction["weights"], updated[keys.IMM_PROBABILITIES]]) if updated is not None \
-            else prediction["weights"]
-        states = torch.cat([prediction["states"], updated[keys.IMM_STATE]]) if updated is not None else prediction["states"]
-        covariances = (torch.cat([prediction["covariances"], updated[keys.IMM_COVARIANCE]]) if updated is not None
-                       else prediction["covariances"])
-        weights = torch.cat([miss, beta])[:, None] * mode_probabilities  # [H, r]
-        modes = torch.arange(r, device=miss.device)
-        mode_group = (group[:, None] * r + modes).reshape(-1)
-        probability, mode_state, mode_covariance = _reduce(weights.reshape(-1), mode_group, states.reshape(-1, 6),
+        mode_weights = weights[:, None] * torch.cat([prediction["weights"], updated[keys.IMM_PROBABILITIES]])  # [H, r]
+        states = torch.cat([prediction["states"], updated[keys.IMM_STATE]])
+        covariances = torch.cat([prediction["covariances"], updated[keys.IMM_COVARIANCE]])
+        mode_group = (group[:, None] * r + torch.arange(r, device=miss.device)).reshape(-1)
+        probability, mode_state, mode_covariance = _reduce(mode_weights.reshape(-1), mode_group, states.reshape(-1, 6),
                                                            covariances.reshape(-1, 6, 6), n * r)
         probability = probability.reshape(n, r)
         mode_state, mode_covariance = mode_state.reshape(n, r, 6), mode_covariance.reshape(n, r, 6, 6)
         posterior_state, posterior_covariance = eq.combine(probability, mode_state, mode_covariance)
         state = {keys.IMM_PROBABILITIES: probability, keys.IMM_STATE: mode_state, keys.IMM_COVARIANCE: mode_covariance}
     else:
-        states = torch.cat([prediction["state"], updated[keys.POSTERIOR_STATE]]) if updated is not None else prediction["state"]
-        covariances = (torch.cat([prediction["covariance"], updated[keys.POSTERIOR_COVARIANCE]]) if updated is not None
-                       else prediction["covariance"])
-        _, posterior_state, posterior_covariance = _reduce(torch.cat([miss, beta]), group, states, covariances, n)
+        states = torch.cat([prediction["state"], updated[keys.POSTERIOR_STATE]])
+        covariances = torch.cat([prediction["covariance"], updated[keys.POSTERIOR_COVARIANCE]])
+        _, posterior_state, posterior_covariance = _reduce(weights, group, states, covariances, n)
         state = {}
     return {**state, keys.POSTERIOR_STATE: posterior_state, keys.POSTERIOR_COVARIANCE: posterior_covariance,
             ("association", "miss"): miss, ("association", "pairs"): beta}

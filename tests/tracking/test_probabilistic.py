@@ -105,3 +105,21 @@ def test_bad_settings_are_named():
         association_probabilities(pairs, torch.zeros(0), 1, 0, 0.9, 0.0, 0.99)
     with pytest.raises(ValueError, match=r"detection_probability must be in \(0, 1\]"):
         association_probabilities(pairs, torch.zeros(0), 1, 0, 1.5, 1.0, 0.99)
+
+
+@pytest.mark.parametrize("make", [KalmanFilter, IMM], ids=["kf", "imm"])
+@pytest.mark.parametrize("n_detections", [0, 1], ids=["empty-scan", "outside-every-gate"])
+def test_without_a_gated_detection_the_prior_passes_through(make, n_detections):
+    estimator = make().double()
+    state = {keys.POSTERIOR_STATE: torch.zeros(2, 6, dtype=torch.float64),
+             keys.POSTERIOR_COVARIANCE: torch.eye(6, dtype=torch.float64).expand(2, 6, 6),
+             keys.IMM_PROBABILITIES: torch.full((2, 4), 0.25, dtype=torch.float64),
+             keys.IMM_STATE: torch.zeros(2, 4, 6, dtype=torch.float64),
+             keys.IMM_COVARIANCE: torch.eye(6, dtype=torch.float64).expand(2, 4, 6, 6)}
+    prediction = predict_tracks(estimator, state, torch.tensor(0.1, dtype=torch.float64))
+    z = torch.full((n_detections, 4), 100.0, dtype=torch.float64)
+    R = torch.eye(4, dtype=torch.float64).expand(n_detections, 4, 4)
+    out = probabilistic_update(estimator, prediction, z, R, None, gate(estimator, prediction, z, R), 0.9, 1e-3)
+    torch.testing.assert_close(out[keys.POSTERIOR_STATE], prediction["state"])
+    torch.testing.assert_close(out[keys.POSTERIOR_COVARIANCE], prediction["covariance"])
+    torch.testing.assert_close(out[("association", "miss")], torch.ones(2, dtype=torch.float64))
