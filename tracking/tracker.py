@@ -59,6 +59,7 @@ from tracking.probabilistic import probabilistic_update
 from tracking.updates import recurrent_state, start_tracks, update_tracks, with_measurement
 
 ASSOCIATIONS = ("most_pairs", "least_distance", "pda", "jpda")
+PROBABILISTIC = ("pda", "jpda")
 
 
 @dataclass
@@ -134,9 +135,9 @@ class Tracker:
             raise ValueError(f"Tracker: expected confirm_hits <= confirm_window <= 62, got {confirm_hits}, {confirm_window}")
         if association not in ASSOCIATIONS:
             raise ValueError(f"Tracker: association must be one of {ASSOCIATIONS}, got {association!r}")
-        if association in ("pda", "jpda") and (detection_probability is None or clutter_density is None):
+        if association in PROBABILISTIC and (detection_probability is None or clutter_density is None):
             raise ValueError(f"Tracker: association {association!r} needs detection_probability and clutter_density")
-        if association in ("pda", "jpda") and confirmed_first:
+        if association in PROBABILISTIC and confirmed_first:
             raise ValueError(f"Tracker: association {association!r} weighs every track's hypotheses jointly; "
                              "confirmed_first is for the GNN")
         self.detection_probability, self.clutter_density = detection_probability, clutter_density
@@ -159,6 +160,21 @@ class Tracker:
         else:
             chosen = gnn(pairs, len(tracks), len(detections))
         return torch.where(chosen >= 0, detections[chosen.clamp_min(0)], -1)
+
+    def _assignment(self, tracks: Tracks, prediction: dict, z: Tensor, R: Tensor, context: dict) -> Tensor:
+        """The GNN's detection for each track (-1: none): one assignment over every track, or
+        the confirmed tracks first and the tentative ones on the detections they left."""
+        everything = torch.arange(len(z), device=z.device)
+        if not self.confirmed_first:
+            return self._associate(prediction, torch.arange(len(tracks), device=z.device), z, R, context, everything)
+        assignment = torch.full((len(tracks),), -1, dtype=torch.long, device=z.device)
+        first = torch.nonzero(tracks.confirmed).flatten()
+        assignment[first] = self._associate(prediction, first, z, R, context, everything)
+        left = torch.ones(len(z), dtype=torch.bool, device=z.device)
+        left[assignment[assignment >= 0]] = False
+        second = torch.nonzero(~tracks.confirmed).flatten()
+        assignment[second] = self._associate(prediction, second, z, R, context, everything[left])
+        return assignment
 
     def _duplicates(self, state: dict, pairs, updates: Tensor, ids: Tensor) -> Tensor:
         """``[N]`` bool: tracks that follow the same object as another. PDA and JPDA update
@@ -215,36 +231,24 @@ class Tracker:
         if tracks.time is not None and time < tracks.time:
             raise ValueError(f"Tracker.step: the scan's time {time} s is before the last scan's {tracks.time} s; "
                              "scans must come in time order (an out-of-sequence scan is not supported)")
+        probabilistic = self.association in PROBABILISTIC
+        hit = torch.zeros(len(tracks), dtype=torch.bool, device=z.device)  # took a detection (or gated one: PDA, JPDA)
+        taken = torch.zeros(len(z), dtype=torch.bool, device=z.device)  # no track is born of it
+        state, pairs = tracks.state, None
         if len(tracks):
             dt = torch.tensor(time - tracks.time, dtype=z.dtype, device=z.device)
             prediction = predict_tracks(self.estimator, tracks.state, dt)
-            everything = torch.arange(len(z), device=z.device)
-            if self.association in ("pda", "jpda"):
+            if probabilistic:
                 pairs = gate(self.estimator, prediction, z, R, context, self.gate_probability, self.pre_gate, self.margin)
                 state = recurrent_state(probabilistic_update(self.estimator, prediction, z, R, context, pairs,
-                                                        self.detection_probability, self.clutter_density,
-                                                        joint=self.association == "jpda"))
-                # A track is hit where its gate holds a detection; no gated detection starts a track.
-                assignment = torch.full((len(tracks),), -1, dtype=torch.long, device=z.device)
-                assignment[pairs.track] = pairs.detection
-                gated = torch.zeros(len(z), dtype=torch.bool, device=z.device)
-                gated[pairs.detection] = True
-            elif self.confirmed_first:
-                assignment = torch.full((len(tracks),), -1, dtype=torch.long, device=z.device)
-                first = torch.nonzero(tracks.confirmed).flatten()
-                assignment[first] = self._associate(prediction, first, z, R, context, everything)
-                left = torch.ones(len(z), dtype=torch.bool, device=z.device)
-                left[assignment[assignment >= 0]] = False
-                second = torch.nonzero(~tracks.confirmed).flatten()
-                assignment[second] = self._associate(prediction, second, z, R, context, everything[left])
+                                                             self.detection_probability, self.clutter_density,
+                                                             joint=self.association == "jpda"))
+                hit[pairs.track], taken[pairs.detection] = True, True
             else:
-                assignment = self._associate(prediction, torch.arange(len(tracks), device=z.device), z, R, context,
-                                             everything)
-            if self.association not in ("pda", "jpda"):
+                assignment = self._assignment(tracks, prediction, z, R, context)
                 state = recurrent_state(update_tracks(self.estimator, prediction, z, R, context, assignment))
-        else:
-            assignment, state = torch.zeros(0, dtype=torch.long, device=z.device), tracks.state
-        hit = assignment >= 0
+                hit = assignment >= 0
+                taken[assignment[hit]] = True
         window = (1 << (self.confirm_window or 62)) - 1
         hits, updates = ((tracks.hits << 1) | hit.long()) & window, tracks.updates + hit.long()
         age, misses = tracks.age + 1, torch.where(hit, 0, tracks.misses + 1)
@@ -257,14 +261,10 @@ class Tracker:
             tentative_lives = count + (self.confirm_window - age).clamp_min(0) >= self.confirm_hits
         # A track confirmed at this scan was hit at it: only the earlier confirmed can be deleted.
         keep = torch.where(confirmed, misses < self.max_misses, tentative_lives)
-        if self.association in ("pda", "jpda") and len(tracks):
+        if pairs is not None:
             keep &= ~self._duplicates(state, pairs, updates, tracks.ids)
         survivors = replace(tracks, state=state, hits=hits, updates=updates, misses=misses, age=age,
                             confirmed=confirmed).select(keep)
-        taken = torch.zeros(len(z), dtype=torch.bool, device=z.device)
-        taken[assignment[hit]] = True
-        if self.association in ("pda", "jpda") and len(tracks):
-            taken = gated
         births = torch.nonzero(~taken).flatten()
         born = start_tracks(self.estimator, z[births], R[births], {k: v[births] for k, v in context.items()})
         n_born = len(births)
