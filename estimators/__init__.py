@@ -1,6 +1,6 @@
 """Interchangeable state estimators sharing one tensordict schema (see estimators.keys)."""
 
-from estimators import backends, dense, equations, keys
+from estimators import backends, config, dense, equations, keys
 from estimators.base import Estimator
 from estimators.imm import IMM
 from estimators.kalman import KalmanFilter, UnscentedKalmanFilter
@@ -30,6 +30,7 @@ __all__ = [
     "VisibleFaceDetection",
     "SigmaPoints",
     "UnscentedKalmanFilter",
+    "config",
     "dense",
     "keys",
     "rollout",

@@ -19,10 +19,11 @@ from torch import Tensor
 from torchrl.data import Composite
 
 from estimators import backends, equations, keys
+from estimators.config import Configurable
 from estimators.validation import check_carried_state, check_step_inputs
 
 
-class Estimator(TensorDictModuleBase):
+class Estimator(TensorDictModuleBase, Configurable):
     """Base class of the schema's estimators (see docs/design.md, "The schema").
 
     Args:

@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from estimators import keys
+from estimators.config import Configurable
 
 LOG_2PI = math.log(2 * math.pi)
 N_OBS = keys.MEASUREMENT_DIM
@@ -168,7 +169,7 @@ def kalman_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid
                         log_likelihood)
 
 
-class SigmaPoints:
+class SigmaPoints(Configurable):
     """Van der Merwe's scaled sigma points (Julier & Uhlmann's scaled unscented transform).
 
     ``2n + 1`` points ``x``, ``x ± √(n+λ) Lᵢ`` (``L`` the Cholesky factor of ``P``, ``Lᵢ`` its
@@ -204,10 +205,11 @@ class SigmaPoints:
         """Mean and covariance weights, each ``[2n + 1]``."""
         scale = self.scale(n)
         lam = scale - n
-        mean = torch.full((2 * n + 1,), 0.5 / scale, dtype=dtype, device=device)
-        mean[0] = lam / scale
-        cov = mean.clone()
-        cov[0] = lam / scale + 1 - self.alpha**2 + self.beta
+        # Built from blocks, not filled in place: a traced program (estimators.export) then
+        # holds no tensor constant, which torch.export.save refuses inside the float64 repair.
+        rest = torch.full((2 * n,), 0.5 / scale, dtype=dtype, device=device)
+        mean = torch.cat([torch.full((1,), lam / scale, dtype=dtype, device=device), rest])
+        cov = torch.cat([torch.full((1,), lam / scale + 1 - self.alpha**2 + self.beta, dtype=dtype, device=device), rest])
         return mean, cov
 
     def points(self, state: Tensor, covariance: Tensor) -> tuple[Tensor, Tensor, Tensor]:

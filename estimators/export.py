@@ -56,7 +56,7 @@ def fresh_state(estimator: Estimator, n_tracks: int, dtype: torch.dtype = torch.
 
 def _state_shapes(estimator: Estimator, dtype) -> list[tuple[tuple[int, ...], bool]]:
     """Each state entry's per-track shape and whether it is floating, from one eager step."""
-    seq = _example_sequence(estimator, 1, None, dtype)
+    seq = example_sequence(estimator, 1, None, dtype)
     with torch.no_grad():
         out = estimator.step(*step_inputs(seq[:1, 0]), {k: seq[:1, 0].get(k) for k in estimator.extra_in_keys})
     return [(tuple(out[k].shape[1:]), out[k].is_floating_point()) for k in estimator.state_keys]
@@ -150,22 +150,28 @@ class SequenceProgram(StepProgram):
         return (*(torch.stack(values, 1) for values in zip(*per_step)), *carried)
 
 
-def _example_sequence(estimator: Estimator, n_points: int, steps: int | None, dtype) -> TensorDictBase:
-    """Example inputs of the estimator's measurement model (raw detections with their sensor
-    poses for a radar model; the Cartesian points otherwise, with a sensor pose if it needs one)."""
-    from estimators.measurements import RadarDetection
+def example_sequence(estimator: Estimator, n_points: int, steps: int | None, dtype,
+                     tracks: int = _EXAMPLE_TRACKS, seed: int = 0) -> TensorDictBase:
+    """Random inputs of the estimator's measurement model, ``[tracks, steps]`` (raw detections
+    with their sensor poses for a radar model; the Cartesian points otherwise, with a sensor
+    pose if it needs one), and the simulated truth the oracle reads."""
+    from estimators.measurements import PositionVelocity, RadarDetection
     from estimators.testing import random_radar_sequence, random_sequence
 
     if isinstance(getattr(estimator, "measurement", None), RadarDetection):
-        return random_radar_sequence(batch=_EXAMPLE_TRACKS, steps=steps or 1, n_points=n_points, dtype=dtype, seed=0)
-    seq = random_sequence(batch=_EXAMPLE_TRACKS, steps=steps or 1, n_points=n_points, dtype=dtype, seed=0)
+        return random_radar_sequence(batch=tracks, steps=steps or 1, n_points=n_points, dtype=dtype, seed=seed)
+    seq = random_sequence(batch=tracks, steps=steps or 1, n_points=n_points, dtype=dtype, seed=seed)
+    dim = len(getattr(estimator, "measurement", PositionVelocity()).names)
+    if dim < keys.MEASUREMENT_DIM:  # a model of the first components (Position): those of the points
+        seq.set(keys.MEASUREMENT_Z, seq.get(keys.MEASUREMENT_Z)[..., :dim].contiguous())
+        seq.set(keys.MEASUREMENT_R, seq.get(keys.MEASUREMENT_R)[..., :dim, :dim].contiguous())
     if keys.MEASUREMENT_SENSOR_POSE in estimator.extra_in_keys:
         seq.set(keys.MEASUREMENT_SENSOR_POSE, torch.zeros(*seq.batch_size, n_points, 3, dtype=dtype))
     return seq
 
 
 def _example(estimator: Estimator, n_points: int, steps: int | None, dtype) -> tuple[Tensor, ...]:
-    seq = _example_sequence(estimator, n_points, steps, dtype)
+    seq = example_sequence(estimator, n_points, steps, dtype)
     inputs = step_inputs(seq, estimator) if steps else step_inputs(seq[:, 0], estimator)
     return (*inputs, *fresh_state(estimator, _EXAMPLE_TRACKS, dtype))
 

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from estimators import backends, keys
+from estimators.config import Configurable
 
 # The radar's pose (x, y, yaw) in the tracking frame per point; azimuth is measured from the
 # sensor's boresight (yaw), counter-clockwise.
@@ -44,7 +45,7 @@ def wrap_angle(angle: Tensor) -> Tensor:
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
 
 
-class MeasurementModel(nn.Module):
+class MeasurementModel(nn.Module, Configurable):
     """Base class: ``z = h(x, context) + v``, ``v ~ N(0, R)`` with ``R`` given per point.
 
     Subclasses set :attr:`names` (one per component), :attr:`angular` (which components are
@@ -149,12 +150,11 @@ class Position(_ObservedStates):
         self.initial_velocity_std = float(initial_velocity_std)
 
     def initial_state(self, z, R, context):
-        batch = z.shape[:-1]
-        mean = torch.cat([z, z.new_zeros(*batch, 2)], -1)
-        cov = z.new_zeros(*batch, 4, 4)
-        cov[..., :2, :2] = R
-        cov[..., 2, 2] = cov[..., 3, 3] = self.initial_velocity_std**2
-        return mean, cov
+        mean = torch.cat([z, torch.zeros_like(z)], -1)
+        # Blocks, not in-place fills: an exported program then holds no tensor constant.
+        zeros = torch.zeros_like(R)
+        velocity = torch.diag_embed(torch.full_like(z, self.initial_velocity_std**2))
+        return mean, torch.cat([torch.cat([R, zeros], -1), torch.cat([zeros, velocity], -1)], -2)
 
     def extra_repr(self) -> str:
         return f"initial_velocity_std={self.initial_velocity_std:g}"

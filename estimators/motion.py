@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from estimators import backends
+from estimators.config import Configurable
 
 
 def _per_axis(block: Tensor) -> Tensor:
@@ -55,7 +56,7 @@ def _discrete_noise(dt: Tensor) -> Tensor:
     return _per_axis(gamma.unsqueeze(-1) * gamma.unsqueeze(-2))
 
 
-class MotionModel(nn.Module):
+class MotionModel(nn.Module, Configurable):
     """Base class: a noise standard deviation, optionally learnable, and ``F``, ``Q`` of ``dt``.
 
     Args:

@@ -54,7 +54,8 @@ class OracleFilter(KalmanFilter):
         target_mask = state[keys.TARGET_MASK]
         known = target_mask[..., keys.ACCELERATION].all(-1)
         padded = ~target_mask.any(-1)  # a padded step knows nothing, and is a pure prediction nobody scores
-        if not bool((known | padded).all()):
+        # Checked eagerly; a traced program (estimators.export) leaves data checks outside.
+        if not torch.compiler.is_compiling() and not bool((known | padded).all()):
             raise ValueError(f"key {keys.TARGET_MASK!r}: the oracle needs the true acceleration at every step "
                              "(simulated ground truth); some steps do not have it")
         return torch.where(known[..., None], state[keys.TARGET_STATE][..., keys.ACCELERATION], 0.0)

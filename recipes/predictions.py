@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from datamodules import files
-from estimators import keys
+from estimators import config, keys
 
 IDENTITY = ("split", "sequence", "track_id")  # looked up in the dataset by window_id
 
@@ -81,6 +81,7 @@ def provenance(trainer, task) -> dict:
     return {
         "estimator_class": f"{type(estimator).__module__}.{type(estimator).__qualname__}",
         "estimator": repr(estimator),
+        "estimator_config": config.to_config(estimator),  # class_path/init_args: estimators.config.from_config builds it
         "task": {k: v for k, v in dict(task.hparams).items() if isinstance(v, (str, int, float, bool, list, type(None)))},
         "checkpoint": str(trainer.ckpt_path) if trainer.ckpt_path else None,
         "data_path": str(datamodule.path),

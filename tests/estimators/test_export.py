@@ -8,7 +8,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import IMM, KalmanFilter, KalmanNet, RadarDetection, VisibleFace, export, keys, rollout
+from estimators import (IMM, KalmanFilter, KalmanNet, OracleFilter, Position, RadarDetection, UnscentedKalmanFilter,
+                        VisibleFace, VisibleFaceDetection, export, keys, rollout)
 from estimators.equations import is_positive_definite
 from estimators.testing import random_radar_sequence, random_sequence
 
@@ -172,3 +173,67 @@ def test_exported_sequence_equals_rollout(name):
         eager = rollout(estimator, seq)
     for key, value in zip(export.SequenceProgram(estimator).output_keys, out):
         torch.testing.assert_close(value, eager[key], rtol=1e-4, atol=1e-4, equal_nan=True, msg=f"{key}")
+
+
+# Every filter and measurement model, as a pipeline deploys it: exported, saved, loaded in a
+# fresh Python that imports torch alone (not this project), run for several steps on another
+# number of tracks than it was traced with, and equal to the eager filter.
+DEPLOYED = {
+    "KF": lambda: KalmanFilter(),
+    "KF-position": lambda: KalmanFilter(measurement=Position()),
+    "EKF-raw-detections": lambda: KalmanFilter(measurement=RadarDetection()),
+    "EKF-visible-face": lambda: KalmanFilter(measurement=VisibleFace()),
+    "UKF-visible-face-detections": lambda: UnscentedKalmanFilter(measurement=VisibleFaceDetection()),
+    "IMM": lambda: IMM(),
+    "IMM-raw-detections": lambda: IMM(measurement=RadarDetection()),
+    "KalmanNet": lambda: KalmanNet(),
+    "oracle": lambda: OracleFilter(),
+}
+# Tracing takes 2-22 s each on two cores (benchmarks/bench_export.py); two cases run by default.
+QUICK = {("KF", "float32"), ("KalmanNet", "float64")}
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+_FRESH_PROCESS = """
+import sys, torch
+folder = sys.argv[1]
+case = torch.load(folder + "/inputs.pt")
+program = torch.export.load(folder + "/step.pt2").module()
+state, outputs = case["state"], []
+for step in case["steps"]:
+    out = program(*step, *state)
+    state = out[:case["n_state"]]
+    outputs.append(out)
+torch.save(outputs, folder + "/outputs.pt")
+"""
+
+
+def _deployed_cases():
+    for name in DEPLOYED:
+        for dtype in DTYPES:
+            marks = () if (name, dtype) in QUICK else (SLOW,)
+            yield pytest.param(name, dtype, id=f"{name}-{dtype}", marks=marks)
+
+
+@pytest.mark.parametrize("name,dtype", list(_deployed_cases()))
+def test_a_saved_program_runs_in_a_fresh_process_as_the_eager_filter(name, dtype, tmp_path):
+    import subprocess
+    import sys
+
+    torch.manual_seed(0)
+    estimator = DEPLOYED[name]().to(DTYPES[dtype])
+    torch.export.save(export.export_step(estimator, n_points=N_POINTS, dtype=DTYPES[dtype]), tmp_path / "step.pt2")
+    seq = export.example_sequence(estimator, N_POINTS, steps=4, dtype=DTYPES[dtype], tracks=5, seed=7)
+    steps = [export.step_inputs(seq[:, t], estimator) for t in range(4)]
+    torch.save({"steps": steps, "state": export.fresh_state(estimator, 5, DTYPES[dtype]),
+                "n_state": len(estimator.state_keys)}, tmp_path / "inputs.pt")
+    subprocess.run([sys.executable, "-c", _FRESH_PROCESS, str(tmp_path)], check=True, timeout=300)
+    outputs = torch.load(tmp_path / "outputs.pt")
+    estimator.native = False  # the program traced the torch reference
+    with torch.no_grad():
+        eager = rollout(estimator, seq)
+    # float32: the saved graph may fuse or order the same operations otherwise; float64 keeps ~1e-12.
+    tolerance = dict(rtol=1e-5, atol=1e-4) if dtype == "float32" else dict(rtol=1e-10, atol=1e-10)
+    for index, key in enumerate(export.StepProgram(estimator).output_keys):
+        got = torch.stack([out[index] for out in outputs], 1)
+        assert got.dtype == eager[key].dtype, key
+        torch.testing.assert_close(got, eager[key], equal_nan=True, msg=f"{key}", **tolerance)

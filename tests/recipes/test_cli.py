@@ -145,6 +145,10 @@ def test_predictions_carry_their_identity_and_provenance_and_join_the_dataset(sm
     meta = json.loads(table.schema.metadata[b"kalmanbench.provenance"])
     assert meta["estimator_class"] == "estimators.imm.IMM" and "ConstantTurn" in meta["estimator"]
     assert meta["split"] == "validation" and len(meta["manifest_sha256"]) == 64
+    from estimators import config
+    rebuilt = config.from_config(meta["estimator_config"])  # the recipe's IMM, from the file alone
+    assert [type(m).__name__ for m in rebuilt.models] == ["ConstantVelocity", "ConstantAcceleration", "ConstantTurn", "ConstantTurn"]
+    assert [m.turn_rate for m in rebuilt.models[2:]] == [0.35, -0.35]
     dataset = read_split(path, "validation", columns=["window_id", "step", "timestamp", "sequence", "track_id"])
     joined = table.select(["window_id", "step", "timestamp", "sequence", "track_id"]).join(
         dataset.rename_columns(["window_id", "step", "ts", "seq", "track"]), keys=["window_id", "step"])
