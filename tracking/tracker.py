@@ -67,8 +67,9 @@ class Tracks:
     """The tracks between scans: the filter's recurrent ``state`` (each entry ``[N, ...]``),
     ``ids [N]``, ``hits [N]`` (a bit per scan of the confirmation window, newest lowest),
     ``updates [N]`` (hits since birth, the start included), ``misses [N]`` (consecutive),
-    ``age [N]`` (scans since birth), ``confirmed [N]``, the last scan's ``time`` and the
-    ``next_id``."""
+    ``age [N]`` (scans since birth), ``confirmed [N]``, the last scan's ``time``, the
+    ``next_id`` and, with an ``out_of_sequence_lag``, the ``history`` of recent scans that a
+    late scan is replayed with."""
 
     state: dict
     ids: Tensor
@@ -79,6 +80,7 @@ class Tracks:
     confirmed: Tensor
     time: float | None
     next_id: int
+    history: tuple = ()  # the scans within the tracker's out_of_sequence_lag, oldest first (_Scan)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -92,6 +94,18 @@ class Tracks:
         """The tracks where ``keep [N]`` (bool or indices)."""
         return replace(self, state={k: v[keep] for k, v in self.state.items()}, ids=self.ids[keep], hits=self.hits[keep], updates=self.updates[keep],
                        misses=self.misses[keep], age=self.age[keep], confirmed=self.confirmed[keep])
+
+
+@dataclass(frozen=True)
+class _Scan:
+    """A scan as :meth:`Tracker.step` took it, and the tracks before it (without their history)."""
+
+    time: float
+    z: Tensor
+    R: Tensor
+    context: dict
+    sensor: str | None
+    before: Tracks | None
 
 
 class Tracker:
@@ -117,13 +131,20 @@ class Tracker:
         sensors: for several sensors, each one's measurement model by name; a scan then names
             its sensor (:meth:`step`'s ``sensor``), and every track takes its detections in
             the model of the scan's sensor, one state for all (scans in time order).
+        out_of_sequence_lag: None (the default): a scan older than the last one is an error.
+            A number of seconds: the tracks keep the scans of that many seconds before the
+            newest (:attr:`Tracks.history`), and a scan up to that much older than the newest
+            is processed in its place in time, by replaying the tracks from just before it
+            through it and every later scan (exactly the tracks in-order scans give; the ids
+            of tracks born after the late scan may change, and the replay costs a step per
+            later scan). An older scan is an error naming the lag.
     """
 
     def __init__(self, estimator, gate_probability: float = 0.99, confirm_hits: int = 3, confirm_window: int | None = 5,
                  max_misses: int = 3, tentative_misses: int = 2, confirmed_first: bool = False,
                  association: str = "most_pairs", detection_probability: float | None = None,
                  clutter_density: float | None = None, pre_gate: bool = True, margin: float = 0.0,
-                 sensors: dict | None = None) -> None:
+                 sensors: dict | None = None, out_of_sequence_lag: float | None = None) -> None:
         if not isinstance(estimator, (KalmanFilter, IMM)):
             raise TypeError(f"Tracker: {type(estimator).__name__} has no Gaussian prior to gate with; expected a "
                             "KalmanFilter, an UnscentedKalmanFilter or an IMM")
@@ -146,6 +167,9 @@ class Tracker:
         self.tentative_misses, self.confirmed_first, self.association = tentative_misses, bool(confirmed_first), association
         self.pre_gate, self.margin = pre_gate, float(margin)
         self.sensors = {name: with_measurement(estimator, model) for name, model in (sensors or {}).items()}
+        if out_of_sequence_lag is not None and not (isinstance(out_of_sequence_lag, (int, float)) and out_of_sequence_lag >= 0):
+            raise ValueError(f"Tracker: out_of_sequence_lag must be None or a number of seconds >= 0, got {out_of_sequence_lag!r}")
+        self.out_of_sequence_lag = out_of_sequence_lag
 
     def _associate(self, prediction: dict, tracks: Tensor, z: Tensor, R: Tensor, context: dict,
                    detections: Tensor) -> Tensor:
@@ -218,19 +242,46 @@ class Tracker:
         """One scan at ``time`` (s) with detections ``z [M, n]``, ``R [M, n, n]`` (and the
         measurement model's ``context`` entries ``[M, k]``), from ``sensor`` where the tracker
         has several: the tracks after it."""
+        time, context = float(time), dict(context or {})
         if self.sensors or sensor is not None:
             if sensor not in self.sensors:
                 raise ValueError(f"Tracker.step: sensor {sensor!r} is not one of the tracker's sensors "
                                  f"{sorted(self.sensors)}")
             scan = replace_estimator(self, self.sensors[sensor])
-            return scan.step(tracks, time, z, R, context)
-        context = dict(context or {})
-        check_detections(self.estimator.measurement, z, R, context)
+        else:
+            scan = self
+        check_detections(scan.estimator.measurement, z, R, context)
+        if tracks is not None and tracks.time is not None and time < tracks.time:
+            return self._out_of_sequence(tracks, _Scan(time, z, R, context, sensor, None))
+        after = scan._in_order(tracks, time, z, R, context)
+        if self.out_of_sequence_lag is None:
+            return after
+        recent = tuple(s for s in (tracks.history if tracks is not None else ()) if s.time >= time - self.out_of_sequence_lag)
+        before = replace(tracks, history=()) if tracks is not None else None
+        return replace(after, history=(*recent, _Scan(time, z, R, context, sensor, before)))
+
+    def _out_of_sequence(self, tracks: Tracks, late: _Scan) -> Tracks:
+        """The tracks as if ``late`` had come in its place in time: replayed from the tracks
+        before the first later scan, through ``late`` and every later scan."""
+        lag = self.out_of_sequence_lag
+        if lag is None:
+            raise ValueError(f"Tracker.step: the scan's time {late.time} s is before the last scan's {tracks.time} s; "
+                             "scans must come in time order, or set Tracker(out_of_sequence_lag=seconds) to "
+                             "process a late scan in its place")
+        if late.time < tracks.time - lag:
+            raise ValueError(f"Tracker.step: the scan's time {late.time} s is {tracks.time - late.time:g} s before the "
+                             f"last scan's {tracks.time} s, more than the out_of_sequence_lag of {lag:g} s")
+        earlier = tuple(s for s in tracks.history if s.time <= late.time)
+        later = [s for s in tracks.history if s.time > late.time]  # the newest scan at least
+        base = later[0].before
+        replayed = replace(base, history=earlier) if base is not None else None
+        for scan in (late, *later):
+            replayed = self.step(replayed, scan.time, scan.z, scan.R, scan.context, scan.sensor)
+        return replayed
+
+    def _in_order(self, tracks: Tracks | None, time: float, z: Tensor, R: Tensor, context: dict) -> Tracks:
+        """One scan no earlier than the last, with this tracker's filter (:meth:`step`)."""
         tracks = self.empty(z) if tracks is None else tracks
-        time = float(time)
-        if tracks.time is not None and time < tracks.time:
-            raise ValueError(f"Tracker.step: the scan's time {time} s is before the last scan's {tracks.time} s; "
-                             "scans must come in time order (an out-of-sequence scan is not supported)")
         probabilistic = self.association in PROBABILISTIC
         hit = torch.zeros(len(tracks), dtype=torch.bool, device=z.device)  # took a detection (or gated one: PDA, JPDA)
         taken = torch.zeros(len(z), dtype=torch.bool, device=z.device)  # no track is born of it

@@ -175,3 +175,53 @@ def test_several_sensors_feed_one_state_each_in_its_own_model():
     assert type(kf.measurement).__name__ == "PositionVelocity"  # the views did not change it
     with pytest.raises(ValueError, match=r"sensor 'lidar' is not one of the tracker's sensors \['camera', 'radar'\]"):
         tracker.step(tracks, 4.0, torch.zeros(1, 2), torch.eye(2)[None], sensor="lidar")
+
+
+def _same_tracks(got, expected):
+    assert got.ids.tolist() == expected.ids.tolist() and got.next_id == expected.next_id and got.time == expected.time
+    for name in ("hits", "updates", "misses", "age", "confirmed"):
+        assert torch.equal(getattr(got, name), getattr(expected, name)), name
+    for key in expected.state:
+        torch.testing.assert_close(got.state[key], expected.state[key], rtol=0, atol=0, equal_nan=True, msg=str(key))
+
+
+@pytest.mark.parametrize("association", ["most_pairs", "jpda"])
+def test_a_late_scan_within_the_lag_gives_the_tracks_of_scans_in_order(association):
+    """Scans delivered late (two, three and five scans behind, one of them from another
+    sensor) are processed in their place in time: the tracks equal those of the same scans in
+    time order, exactly, ids and management included."""
+    from estimators import ConstantVelocity
+    from estimators.measurements import PositionVelocity
+
+    probabilistic = dict(detection_probability=0.9, clutter_density=CLUTTER_DENSITY) if association == "jpda" else {}
+    kf = KalmanFilter(ConstantVelocity(1.0)).double()
+    settings = dict(association=association, sensors={"a": PositionVelocity(), "b": PositionVelocity()}, **probabilistic)
+    scans = [(time, z, R, "a" if i % 3 else "b") for i, (time, _, z, R) in enumerate(_scenario(seed=1, scans=30))]
+    in_order, late = Tracker(kf, **settings), Tracker(kf, out_of_sequence_lag=0.55, **settings)
+    expected = None
+    for time, z, R, sensor in scans:
+        expected = in_order.step(expected, time, z, R, sensor=sensor)
+    delivery = list(range(30))
+    for position, delay in ((8, 2), (15, 3), (25, 5)):  # scan `position` arrives after `delay` later ones
+        delivery.remove(position)
+        delivery.insert(position + delay, position)
+    tracks = None
+    for index in delivery:
+        time, z, R, sensor = scans[index]
+        tracks = late.step(tracks, time, z, R, sensor=sensor)
+    _same_tracks(tracks, expected)
+    assert all(s.time >= tracks.time - 0.55 for s in tracks.history) and len(tracks.history) == 6
+
+
+def test_a_scan_older_than_the_lag_or_without_it_is_refused():
+    kf = KalmanFilter()
+    scans = [(0.1 * i, torch.full((1, 4), float(i)), torch.eye(4)[None]) for i in range(6)]
+    for lag, late_time, message in ((None, 0.35, r"set Tracker\(out_of_sequence_lag=seconds\)"),
+                                    (0.2, 0.25, "0.25 s before the last scan's 0.5 s, more than the out_of_sequence_lag of 0.2 s")):
+        tracker, tracks = Tracker(kf, out_of_sequence_lag=lag), None
+        for time, z, R in scans:
+            tracks = tracker.step(tracks, time, z, R)
+        with pytest.raises(ValueError, match=message):
+            tracker.step(tracks, late_time, torch.zeros(1, 4), torch.eye(4)[None])
+    with pytest.raises(ValueError, match="out_of_sequence_lag must be None or a number of seconds >= 0"):
+        Tracker(kf, out_of_sequence_lag=-1.0)
