@@ -69,6 +69,7 @@ INNOVATION_MASK = ("innovation", "mask")  # [*B, P] bool
 # A fixed-interval smoother's estimate from the whole sequence (rollout(..., smooth=True)).
 SMOOTHED_STATE = ("smoothed", "state")  # [*B, 6]
 SMOOTHED_COVARIANCE = ("smoothed", "covariance")  # [*B, 6, 6]
+SMOOTHED_IMM_PROBABILITIES = ("smoothed", "imm_probabilities")  # [*B, r] the IMM smoother's mode probabilities
 
 # --- estimator-owned recurrent state (never on the module) -----------------------------
 IMM_PROBABILITIES = ("imm", "probabilities")  # [*B, r] mode probabilities mu after update

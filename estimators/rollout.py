@@ -29,9 +29,10 @@ def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBas
         out_keys: the outputs wanted (default: all of the estimator's ``out_keys``); an
             estimator may skip the work of the others (KalmanNet's implied covariances,
             which a state loss does not read).
-        smooth: also the fixed-interval RTS smoother's ``("smoothed", "state" | "covariance")``
-            from the whole sequence (:func:`~estimators.smoothing.rts_smooth`; a Kalman filter
-            or its unscented form only).
+        smooth: also the fixed-interval smoother's ``("smoothed", "state" | "covariance")``
+            from the whole sequence: the RTS smoother of a Kalman filter or its unscented form
+            (:func:`~estimators.smoothing.rts_smooth`), the two-pass smoother of an IMM
+            (:func:`~estimators.smoothing.imm_smooth`, with ``("smoothed", "imm_probabilities")``).
 
     Returns:
         A tensordict ``[*B, T]`` with the wanted outputs.
@@ -54,15 +55,24 @@ def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBas
             raise ValueError(f"out_keys: {type(estimator).__name__} does not write {unknown}; it writes {estimator.out_keys}")
     if not smooth:
         return estimator.run_sequence(sequence, state, out_keys=out_keys)
+    from estimators.imm import IMM
     from estimators.kalman import KalmanFilter
-    from estimators.smoothing import rts_smooth
+    from estimators.smoothing import imm_smooth, rts_smooth
 
-    if not isinstance(estimator, KalmanFilter):
+    if isinstance(estimator, KalmanFilter):
+        needed = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE)
+    elif isinstance(estimator, IMM):
+        needed = (keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
+    else:
         raise ValueError(f"rollout(smooth=True): {type(estimator).__name__} has no smoother; the RTS smoother is the "
-                         "KalmanFilter's (and UnscentedKalmanFilter's)")
-    needed = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE)
+                         "KalmanFilter's (and UnscentedKalmanFilter's), the two-pass smoother the IMM's")
     wanted = None if out_keys is None else list(dict.fromkeys([*out_keys, *needed]))
     outputs = estimator.run_sequence(sequence, state, out_keys=wanted)
-    smoothed_state, smoothed_covariance = rts_smooth(estimator.motion, outputs, sequence)
+    if isinstance(estimator, IMM):
+        smoothed_state, smoothed_covariance, smoothed_modes = imm_smooth(estimator, outputs, sequence)
+        outputs = outputs.set(keys.SMOOTHED_IMM_PROBABILITIES, smoothed_modes)
+    else:
+        smoothed_state, smoothed_covariance = rts_smooth(estimator.motion, outputs, sequence)
     outputs = outputs.set(keys.SMOOTHED_STATE, smoothed_state).set(keys.SMOOTHED_COVARIANCE, smoothed_covariance)
-    return outputs if out_keys is None else outputs.select(*out_keys, keys.SMOOTHED_STATE, keys.SMOOTHED_COVARIANCE)
+    added = [k for k in (keys.SMOOTHED_STATE, keys.SMOOTHED_COVARIANCE, keys.SMOOTHED_IMM_PROBABILITIES) if k in outputs.keys(True)]
+    return outputs if out_keys is None else outputs.select(*out_keys, *added)
