@@ -4,6 +4,7 @@ Example:
     kalmanbench study --preset default --out study
     kalmanbench test --config recipes/configs/imm.yaml
     kalmanbench fit --config recipes/configs/kalmannet.yaml --trainer.max_epochs=5
+    kalmanbench track sim tracked --figure
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ COMMANDS = {
     "validate": "validation metrics of an estimator (LightningCLI, like fit)",
     "test": "test metrics on the held-out test split, eight and follow (LightningCLI, like fit)",
     "predict": "estimates to Parquet (LightningCLI, like fit)",
+    "track": "the multi-target tracker over a RadarScenes-layout dataset, tracks to Parquet (kalmanbench track --help)",
 }
 OPTIONS = {
     "--version": "print the installed version and exit",
@@ -259,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         from recipes.study import main as study_main
 
         return study_main(rest)
+    if command == "track":
+        from recipes.track import main as track_main
+
+        return track_main(rest)
     if command in TRAINER_COMMANDS:
         if not rest:
             print(f"kalmanbench {command}: a recipe is needed, e.g. kalmanbench {command} --config "

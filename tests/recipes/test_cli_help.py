@@ -89,6 +89,14 @@ def test_every_study_option_has_help(monkeypatch):
     assert undocumented(parser, "kalmanbench study") == []
 
 
+def test_every_track_option_has_help():
+    from recipes.track import _parser
+
+    parser = _parser()
+    assert {"--filter", "--association", "--min-speed", "--figure"} <= {o for a in parser._actions for o in a.option_strings}
+    assert undocumented(parser, "kalmanbench track") == []
+
+
 def test_the_top_level_help_describes_every_command_and_option():
     from recipes.cli import COMMANDS, OPTIONS, usage
 
