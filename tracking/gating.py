@@ -34,6 +34,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,10 +95,15 @@ class Gate:
 
 def chi_square_quantile(probability: float, dof: int) -> float:
     """The ``probability`` quantile of the chi-square distribution with ``dof`` degrees of freedom."""
-    from scipy.stats import chi2  # the tracking extra's dependency
-
     if not 0 < probability < 1:
         raise ValueError(f"gate: probability must be in (0, 1), got {probability!r}")
+    return _chi_square_quantile(float(probability), int(dof))
+
+
+@functools.lru_cache(maxsize=64)
+def _chi_square_quantile(probability: float, dof: int) -> float:
+    from scipy.stats import chi2  # the tracking extra's dependency; its ppf costs ~0.4 ms a call
+
     return float(chi2.ppf(probability, dof))
 
 
