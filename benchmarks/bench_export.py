@@ -28,23 +28,6 @@ TRACE_TARGET_S = 60.0
 STEPS = 20
 
 
-def filters() -> dict:
-    from estimators import (IMM, KalmanFilter, KalmanNet, OracleFilter, Position, RadarDetection,
-                            UnscentedKalmanFilter, VisibleFace, VisibleFaceDetection)
-
-    return {
-        "KF": lambda: KalmanFilter(),
-        "KF-position": lambda: KalmanFilter(measurement=Position()),
-        "EKF-raw-detections": lambda: KalmanFilter(measurement=RadarDetection()),
-        "EKF-visible-face": lambda: KalmanFilter(measurement=VisibleFace()),
-        "UKF-visible-face-detections": lambda: UnscentedKalmanFilter(measurement=VisibleFaceDetection()),
-        "IMM": lambda: IMM(),
-        "IMM-raw-detections": lambda: IMM(measurement=RadarDetection()),
-        "KalmanNet": lambda: KalmanNet(),
-        "oracle": lambda: OracleFilter(),
-    }
-
-
 def measure(name: str, build, dtype: torch.dtype, n_points: int, tracks: int, repeats: int) -> dict:
     from estimators import export
 
@@ -80,7 +63,9 @@ def measure(name: str, build, dtype: torch.dtype, n_points: int, tracks: int, re
 
 
 def main() -> None:
-    known = filters()
+    from estimators.testing import shipped_filters
+
+    known = shipped_filters()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--filters", nargs="+", choices=list(known), default=list(known),
                         help="which filters to export (default: all)")

@@ -43,6 +43,19 @@ def temporary_path(path) -> Path:
     return path.with_name(f".{path.name}{TEMPORARY_MARK}{os.getpid()}")
 
 
+def write_atomically(path, write) -> None:
+    """``write(temporary)`` writes the file, which is then renamed to ``path``; on any failure
+    the temporary is removed and an earlier ``path`` stays as it was."""
+    path = Path(path)
+    temporary = temporary_path(path)
+    try:
+        write(temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
 def temporary_pid(path) -> int | None:
     """The writer's process id in a temporary's name, or None if it is no temporary of ours."""
     match = _PID.search(Path(path).name)

@@ -203,3 +203,27 @@ def assert_as_accurate_as(value: torch.Tensor, reference: torch.Tensor, truth: t
     known = torch.isfinite(truth) & torch.isfinite(reference)
     error, bound = float32_error(value, truth, known), max(FLOAT32_FLOOR, 2 * float32_error(reference, truth, known))
     assert error <= bound, f"{label}float32 error {error:.3g} of the result's scale, the reference's bound {bound:.3g}"
+
+
+def shipped_filters() -> dict:
+    """A builder of every filter and measurement model the project ships, by name, with
+    default settings (the export tests and ``benchmarks/bench_export.py`` run each).
+
+    Example:
+        >>> sorted(shipped_filters())[:3]
+        ['EKF-raw-detections', 'EKF-visible-face', 'IMM']
+    """
+    from estimators import (IMM, KalmanFilter, KalmanNet, OracleFilter, Position, UnscentedKalmanFilter, VisibleFace,
+                            VisibleFaceDetection)
+
+    return {
+        "KF": lambda: KalmanFilter(),
+        "KF-position": lambda: KalmanFilter(measurement=Position()),
+        "EKF-raw-detections": lambda: KalmanFilter(measurement=RadarDetection()),
+        "EKF-visible-face": lambda: KalmanFilter(measurement=VisibleFace()),
+        "UKF-visible-face-detections": lambda: UnscentedKalmanFilter(measurement=VisibleFaceDetection()),
+        "IMM": lambda: IMM(),
+        "IMM-raw-detections": lambda: IMM(measurement=RadarDetection()),
+        "KalmanNet": lambda: KalmanNet(),
+        "oracle": lambda: OracleFilter(),
+    }

@@ -227,13 +227,7 @@ def write_tracks(path: Path, rows: dict[str, np.ndarray]) -> None:
     from datamodules import files
 
     table = pa.table({k: pa.array(rows[k], type=pa.string() if k == "sequence" else None) for k in TRACK_COLUMNS})
-    temporary = files.temporary_path(path)
-    try:
-        pq.write_table(table, temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    files.write_atomically(path, lambda temporary: pq.write_table(table, temporary))
 
 
 def write_figure(path: Path, name: str, rows: dict[str, np.ndarray], truth: list[np.ndarray] | None) -> None:
@@ -259,13 +253,8 @@ def write_figure(path: Path, name: str, rows: dict[str, np.ndarray], truth: list
     axes.set_title(f"{name}: {len(np.unique(rows['track_id'][confirmed]))} confirmed tracks")
     if truth:
         axes.legend(loc="best")
-    temporary = files.temporary_path(path)
     try:
-        figure.savefig(temporary, dpi=120, format="png")
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+        files.write_atomically(path, lambda temporary: figure.savefig(temporary, dpi=120, format="png"))
     finally:
         plt.close(figure)
 
@@ -351,9 +340,7 @@ def run(args) -> dict:
             summary["sequences"][name] = entry
             if args.figure and index == 0:
                 write_figure(out / "tracks.png", name, rows, truth)
-    temporary = files.temporary_path(out / "summary.json")
-    temporary.write_text(json.dumps(summary, indent=1))
-    os.replace(temporary, out / "summary.json")
+    files.write_atomically(out / "summary.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=1)))
     return summary
 
 

@@ -8,10 +8,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from estimators import (IMM, KalmanFilter, KalmanNet, OracleFilter, Position, RadarDetection, UnscentedKalmanFilter,
-                        VisibleFace, VisibleFaceDetection, export, keys, rollout)
+from estimators import IMM, KalmanFilter, KalmanNet, RadarDetection, VisibleFace, export, keys, rollout
 from estimators.equations import is_positive_definite
-from estimators.testing import random_radar_sequence, random_sequence
+from estimators.testing import random_radar_sequence, random_sequence, shipped_filters
 
 ESTIMATORS = {"KalmanFilter": KalmanFilter, "IMM": IMM, "KalmanNet": KalmanNet}
 N_POINTS = 2
@@ -178,17 +177,7 @@ def test_exported_sequence_equals_rollout(name):
 # Every filter and measurement model, as a pipeline deploys it: exported, saved, loaded in a
 # fresh Python that imports torch alone (not this project), run for several steps on another
 # number of tracks than it was traced with, and equal to the eager filter.
-DEPLOYED = {
-    "KF": lambda: KalmanFilter(),
-    "KF-position": lambda: KalmanFilter(measurement=Position()),
-    "EKF-raw-detections": lambda: KalmanFilter(measurement=RadarDetection()),
-    "EKF-visible-face": lambda: KalmanFilter(measurement=VisibleFace()),
-    "UKF-visible-face-detections": lambda: UnscentedKalmanFilter(measurement=VisibleFaceDetection()),
-    "IMM": lambda: IMM(),
-    "IMM-raw-detections": lambda: IMM(measurement=RadarDetection()),
-    "KalmanNet": lambda: KalmanNet(),
-    "oracle": lambda: OracleFilter(),
-}
+DEPLOYED = shipped_filters()
 # Tracing takes 2-22 s each on two cores (benchmarks/bench_export.py); two cases run by default.
 QUICK = {("KF", "float32"), ("KalmanNet", "float64")}
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
