@@ -183,3 +183,58 @@ class DistanceWeightedLoss(nn.Module):
             None if self.step_mask_key is None else tensordict.get(self.step_mask_key),
             **self.weights,
         )
+
+
+class InnovationLoss(nn.Module):
+    """A loss from the measurements alone: the negative log-likelihood of each step's points
+    under the filter's own prediction of them, ``−Σ_points log N(ν; 0, S)`` (the sequential
+    updates' terms multiply to the step's predictive density), averaged over the steps that
+    have a prior (a track's first step is its start, and padding counts for nothing).
+
+    Minimising it is maximum likelihood of the filter's parameters (the process noise, the
+    IMM's transitions and turn rates) from the measurements: no object state is needed, so a
+    filter trains on data without ground truth (real RadarScenes has none). It needs the
+    filter's innovation covariance: a Kalman filter or an IMM, not KalmanNet (whose
+    covariance is implied by its gain).
+
+    Args:
+        step_mask_key: key of a ``[*B, T]`` bool mask of real steps (None: every step is real).
+
+    Example:
+        >>> from estimators import KalmanFilter, rollout
+        >>> from estimators.testing import random_sequence
+        >>> seq = random_sequence(batch=2, steps=5)
+        >>> out = rollout(KalmanFilter(), seq, out_keys=InnovationLoss.estimate_keys)
+        >>> InnovationLoss()(out.update(seq.select("is_init"))).ndim
+        0
+    """
+
+    estimate_keys = (keys.INNOVATION_LOG_LIKELIHOOD,)
+
+    def __init__(self, step_mask_key=keys.STEP_MASK) -> None:
+        super().__init__()
+        self.step_mask_key = step_mask_key
+
+    @staticmethod
+    def check_estimator(estimator) -> None:
+        """A clear error for an estimator this loss cannot train: KalmanNet's innovation
+        covariance is implied by its learned gain and absent where the gain implies none
+        (those points would cost nothing, which a learned gain would learn to exploit)."""
+        if keys.KALMANNET_GAIN in estimator.out_keys or keys.INNOVATION_LOG_LIKELIHOOD not in estimator.out_keys:
+            raise ValueError(f"InnovationLoss: {type(estimator).__name__} has no predictive density of its measurements "
+                             "to train on (a KalmanFilter or an IMM has); train it with DistanceWeightedLoss on the "
+                             "target states")
+
+    def forward(self, tensordict: TensorDictBase) -> Tensor:
+        log_likelihood = tensordict.get(keys.INNOVATION_LOG_LIKELIHOOD, None)
+        if log_likelihood is None:
+            raise ValueError(f"key {keys.INNOVATION_LOG_LIKELIHOOD!r}: missing; the innovation loss needs the filter's "
+                             "predictive density of its measurements (a KalmanFilter or an IMM writes it)")
+        starts = tensordict.get(keys.IS_INIT, None)
+        if starts is None:
+            raise ValueError(f"key {keys.IS_INIT!r}: missing; the innovation loss leaves each track's start out")
+        counted = ~starts[..., 0]
+        if self.step_mask_key is not None and tensordict.get(self.step_mask_key, None) is not None:
+            counted = counted & tensordict.get(self.step_mask_key)
+        per_step = log_likelihood.sum(-1)
+        return -(torch.where(counted, per_step, 0.0)).sum() / counted.sum().clamp_min(1)

@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 
 from estimators import keys
 from estimators.base import Estimator
-from estimators.losses import DistanceWeightedLoss
+from estimators.losses import DistanceWeightedLoss, InnovationLoss
 from estimators.metrics import EstimationMetrics
 from estimators.rollout import rollout
 from recipes.checkpoints import AtomicCheckpointIO
@@ -67,7 +67,8 @@ class EstimatorTask(L.LightningModule):
     Args:
         estimator: the estimator (``class_path`` in a recipe).
         loss: the training loss (default: the paper's distance-weighted position MSE,
-            masked over padded steps).
+            masked over padded steps; ``estimators.losses.InnovationLoss``: the filter's
+            negative log-likelihood of its measurements, which needs no target state).
         learning_rate: Adam's learning rate (the paper trains with Adam).
         weight_decay: Adam's weight decay.
         max_grad_norm: gradient-norm clipping bound (None: no clipping). A step whose loss
@@ -102,7 +103,7 @@ class EstimatorTask(L.LightningModule):
     def __init__(
         self,
         estimator: Estimator,
-        loss: DistanceWeightedLoss | None = None,
+        loss: DistanceWeightedLoss | InnovationLoss | None = None,
         learning_rate: float = 1e-3,
         weight_decay: float = 0.0,
         max_grad_norm: float | None = 1.0,
@@ -121,6 +122,8 @@ class EstimatorTask(L.LightningModule):
         self.hparams["estimator_class"] = class_name(estimator)
         self.estimator = estimator.double() if precision == "float64" else estimator
         self.loss = loss if loss is not None else DistanceWeightedLoss(step_mask_key=keys.STEP_MASK)
+        if hasattr(self.loss, "check_estimator"):  # a loss that only some estimators can train on
+            self.loss.check_estimator(estimator)
         self.learning_rate, self.weight_decay, self.max_grad_norm = learning_rate, weight_decay, max_grad_norm
         if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
             raise ValueError(f"warmup_steps: {warmup_steps!r}, expected an integer >= 0 (optimiser steps; 0: no warm-up)")

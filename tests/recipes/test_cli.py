@@ -101,6 +101,15 @@ def test_fit_tunes_a_learnable_kalman_filter(smoke_clusters, in_tmp):
     assert code == 0
 
 
+def test_fit_tunes_a_kalman_filter_on_its_measurements_alone(smoke_clusters, in_tmp, capsys):
+    path, _ = smoke_clusters
+    self_supervised = ["--model.loss=estimators.losses.InnovationLoss", "--trainer.fast_dev_run=true", f"--data.path={path}"]
+    assert _run("fit", "--config", str(CONFIGS / "kf.yaml"), *self_supervised,
+                "--model.estimator.init_args.motion.init_args.learnable=true") == 0
+    assert _run("fit", "--config", str(CONFIGS / "kalmannet.yaml"), *self_supervised) == 1
+    assert "InnovationLoss: KalmanNet has no predictive density" in capsys.readouterr().err
+
+
 def test_schema_mismatch_is_named(smoke_clusters, tmp_path, in_tmp, capsys):
     import shutil
 
