@@ -8,7 +8,9 @@ each filter:
   (:func:`predict`; the IMM mixes first, :func:`mix`);
 * each of the step's points updates in turn: :func:`kalman_update` (Joseph form, ``H`` the
   measurement model's Jacobian at the prior: an EKF for a nonlinear model) or
-  :func:`unscented_update` (:class:`SigmaPoints` through ``h``);
+  :func:`unscented_update` (:class:`SigmaPoints` through ``h``), each from its predicted
+  measurement (:func:`linearised_measurement`, :func:`unscented_measurement`: what a tracker
+  gates with);
 * the IMM's mode probabilities follow from the updates' log-likelihoods
   (:func:`mode_probabilities`) and its mixture is moment matched (:func:`combine`; its
   predicted measurement and innovation covariance, angles wrapped, :func:`combine_measurements`).
@@ -138,6 +140,16 @@ def _where_valid(state, covariance, valid, new_state, new_covariance, predicted,
     }
 
 
+def linearised_measurement(state: Tensor, covariance: Tensor, R: Tensor, measurement, context: dict):
+    """The prior's predicted measurement, linearised at its mean: ``ẑ = h(x)``, ``H = ∂h/∂x (x)``,
+    the cross covariance ``P Hᵀ`` and ``S = H P Hᵀ + R`` (the first half of :func:`kalman_update`,
+    and what a tracker's gate needs)."""
+    predicted = measurement.h(state, context)
+    H = measurement.jacobian(state, context)
+    cross = covariance @ H.mT  # P Hᵀ
+    return predicted, H, cross, symmetrise(H @ cross + R)
+
+
 def kalman_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tensor, measurement,
                   context: dict) -> dict:
     """One Kalman update where ``valid``, linearised at the prior (the EKF's, exact for a linear model).
@@ -157,10 +169,7 @@ def kalman_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid
     (``log N(ν; 0, S)``, 0 where not valid).
     """
     R = _padded_R(R, valid)
-    predicted = measurement.h(state, context)
-    H = measurement.jacobian(state, context)
-    cross = covariance @ H.mT  # P Hᵀ
-    innovation_covariance = symmetrise(H @ cross + R)
+    predicted, H, cross, innovation_covariance = linearised_measurement(state, covariance, R, measurement, context)
     gain, residual, new_state, log_likelihood = _gain_and_likelihood(state, z, measurement, predicted, cross,
                                                                      innovation_covariance)
     identity_minus_kh = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device) - gain @ H
@@ -231,6 +240,21 @@ def unscented_mean(measurement, values: Tensor, weights: Tensor) -> Tensor:
     return reference + (weights[:, None] * offsets).sum(-2)
 
 
+def unscented_measurement(state: Tensor, covariance: Tensor, R: Tensor, measurement, context: dict,
+                          sigma_points: SigmaPoints):
+    """The prior's predicted measurement by the unscented transform: ``ẑ = Σ wᵐ h(χᵢ)``, the
+    cross covariance ``C = Σ wᶜ (χᵢ − x)(h(χᵢ) − ẑ)ᵀ`` and ``S = Σ wᶜ (h(χᵢ) − ẑ)(…)ᵀ + R``
+    (the first half of :func:`unscented_update`, and what a tracker's gate needs)."""
+    points, mean_weights, cov_weights = sigma_points.points(state, covariance)
+    point_context = {k: v.unsqueeze(-2).expand(*points.shape[:-1], v.shape[-1]) for k, v in context.items()}
+    values = measurement.h(points, point_context)
+    predicted = unscented_mean(measurement, values, mean_weights)
+    spread = measurement.residual(values, predicted.unsqueeze(-2))
+    deviation = points - state.unsqueeze(-2)
+    innovation_covariance = symmetrise((cov_weights[:, None] * spread).mT @ spread + R)
+    return predicted, (cov_weights[:, None] * deviation).mT @ spread, innovation_covariance
+
+
 def unscented_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, valid: Tensor, measurement,
                      context: dict, sigma_points: SigmaPoints) -> dict:
     """One unscented Kalman update: sigma points of the prior through ``h``.
@@ -241,14 +265,8 @@ def unscented_update(state: Tensor, covariance: Tensor, z: Tensor, R: Tensor, va
     :func:`kalman_update`'s.
     """
     R = _padded_R(R, valid)
-    points, mean_weights, cov_weights = sigma_points.points(state, covariance)
-    point_context = {k: v.unsqueeze(-2).expand(*points.shape[:-1], v.shape[-1]) for k, v in context.items()}
-    values = measurement.h(points, point_context)
-    predicted = unscented_mean(measurement, values, mean_weights)
-    spread = measurement.residual(values, predicted.unsqueeze(-2))
-    deviation = points - state.unsqueeze(-2)
-    innovation_covariance = symmetrise((cov_weights[:, None] * spread).mT @ spread + R)
-    cross = (cov_weights[:, None] * deviation).mT @ spread
+    predicted, cross, innovation_covariance = unscented_measurement(state, covariance, R, measurement, context,
+                                                                    sigma_points)
     gain, residual, new_state, log_likelihood = _gain_and_likelihood(state, z, measurement, predicted, cross,
                                                                      innovation_covariance)
     new_covariance = covariance - gain @ innovation_covariance @ gain.mT

@@ -142,14 +142,10 @@ def _predicted_measurement(estimator, states: Tensor, covariances: Tensor, R: Te
     """``ẑ [K, r, n]`` and ``S [K, r, n, n]`` per mode: linearised, or the unscented transform."""
     measurement, sigma_points = estimator.measurement, getattr(estimator, "sigma_points", None)
     if sigma_points is None:
-        H = measurement.jacobian(states, context)
-        return measurement.h(states, context), eq.symmetrise(H @ covariances @ H.mT + R)
-    points, mean_weights, cov_weights = sigma_points.points(states, covariances)
-    point_context = {k: v.unsqueeze(-2).expand(*points.shape[:-1], v.shape[-1]) for k, v in context.items()}
-    values = measurement.h(points, point_context)
-    predicted = eq.unscented_mean(measurement, values, mean_weights)
-    spread = measurement.residual(values, predicted.unsqueeze(-2))
-    return predicted, eq.symmetrise((cov_weights[:, None] * spread).mT @ spread + R)
+        predicted, _, _, S = eq.linearised_measurement(states, covariances, R, measurement, context)
+        return predicted, S
+    predicted, _, S = eq.unscented_measurement(states, covariances, R, measurement, context, sigma_points)
+    return predicted, S
 
 
 def check_detections(measurement, z: Tensor, R: Tensor, context: dict) -> None:
