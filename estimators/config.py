@@ -7,8 +7,9 @@ was constructed with (:class:`Configurable`). :func:`to_config` turns them into 
 and the state dict (the learned values, with their dtypes), under a temporary name renamed
 when complete; :func:`load` rebuilds the estimator and loads its state. A state dict alone
 needs the code that built the estimator; this file does not. The settings are those of the
-constructor: an attribute changed after construction (``estimator.native = False``) is not
-recorded, a learned parameter is (it is in the state dict).
+constructor, defaults included: an attribute changed after construction
+(``estimator.native = False``) is not recorded, a learned parameter is (it is in the state
+dict), and a model shared by two places comes back as two copies.
 
 Example:
     >>> import torch
@@ -17,7 +18,7 @@ Example:
     >>> imm = IMM(models=[ConstantVelocity(noise_std=2.0), ConstantTurn(turn_rate=0.3)],
     ...           transition=[[0.9, 0.1], [0.2, 0.8]])
     >>> config.to_config(imm)["init_args"]["models"][1]
-    {'class_path': 'estimators.motion.ConstantTurn', 'init_args': {'turn_rate': 0.3}}
+    {'class_path': 'estimators.motion.ConstantTurn', 'init_args': {'turn_rate': 0.3, 'noise_std': 1.0, 'learnable': False, 'learnable_turn_rate': False}}
     >>> with TemporaryDirectory() as folder:
     ...     config.save(imm, f"{folder}/imm.pt")
     ...     restored = config.load(f"{folder}/imm.pt")
@@ -52,7 +53,8 @@ class Configurable:
             cls.__init__ = _recording(cls.__init__)
 
     def init_arguments(self) -> dict[str, Any]:
-        """The arguments the constructor was called with, by name, defaults left out."""
+        """The constructor's arguments by name, its defaults included (a default that changes in
+        the code later does not change a saved filter)."""
         return dict(self.__dict__.get(_ARGUMENTS, {}))
 
 
@@ -63,16 +65,31 @@ def _recording(init):
     def __init__(self, *args, **kwargs):
         init(self, *args, **kwargs)
         if type(self).__init__ is __init__:  # the object's own class, not a parent reached through super()
-            arguments = dict(signature.bind(self, *args, **kwargs).arguments)
+            bound = signature.bind(self, *args, **kwargs)
+            bound.apply_defaults()
+            arguments = dict(bound.arguments)
             arguments.pop(next(iter(signature.parameters)))  # self
             for name, parameter in signature.parameters.items():
-                if parameter.kind is inspect.Parameter.VAR_KEYWORD and name in arguments:
-                    arguments.update(arguments.pop(name))
-                elif parameter.kind is inspect.Parameter.VAR_POSITIONAL and name in arguments:
-                    arguments[name] = list(arguments[name])
-            self.__dict__[_ARGUMENTS] = arguments
+                if parameter.kind is inspect.Parameter.VAR_KEYWORD:
+                    arguments.update(arguments.pop(name, {}))
+                elif parameter.kind is inspect.Parameter.VAR_POSITIONAL:
+                    arguments[name] = list(arguments.get(name, ()))
+            # A snapshot: a list or tensor the caller changes later does not change the record.
+            self.__dict__[_ARGUMENTS] = {name: _snapshot(value) for name, value in arguments.items()}
 
     return __init__
+
+
+def _snapshot(value):
+    if isinstance(value, Configurable):  # a model: its own record describes it
+        return value
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if isinstance(value, (list, tuple)):
+        return [_snapshot(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _snapshot(v) for k, v in value.items()}
+    return value
 
 
 def _class_path(cls: type) -> str:
@@ -121,15 +138,19 @@ def from_config(config: dict[str, Any]) -> Configurable:
     init_args = config.get("init_args") or {}
     if not isinstance(init_args, dict):
         raise ValueError(f"class_path {where!r}: 'init_args' must be a dict of settings, got {type(init_args).__name__}")
+    settings = {k: _built(v) for k, v in init_args.items()}
+    positional = [name for name, p in inspect.signature(cls.__init__).parameters.items()
+                  if p.kind is inspect.Parameter.VAR_POSITIONAL]
+    args = settings.pop(positional[0], []) if positional else []
     try:
-        return cls(**{k: _built(v) for k, v in init_args.items()})
+        return cls(*args, **settings)
     except TypeError as err:
         raise ValueError(f"class_path {where!r}: the settings do not fit its constructor ({err})") from err
 
 
 def _built(value):
-    if isinstance(value, dict) and "class_path" in value:
-        return from_config(value)
+    if isinstance(value, dict):
+        return from_config(value) if "class_path" in value else {k: _built(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_built(v) for v in value]
     return value

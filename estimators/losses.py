@@ -217,10 +217,14 @@ class InnovationLoss(nn.Module):
 
     @staticmethod
     def check_estimator(estimator) -> None:
-        """A clear error for an estimator this loss cannot train: KalmanNet's innovation
-        covariance is implied by its learned gain and absent where the gain implies none
-        (those points would cost nothing, which a learned gain would learn to exploit)."""
-        if keys.KALMANNET_GAIN in estimator.out_keys or keys.INNOVATION_LOG_LIKELIHOOD not in estimator.out_keys:
+        """A clear error for an estimator this loss cannot train: only a Kalman filter (or
+        its unscented form) and an IMM predict their measurements with a density. KalmanNet's
+        innovation covariance is implied by its learned gain and absent where the gain implies
+        none (those points would cost nothing, which a learned gain would learn to exploit)."""
+        from estimators.imm import IMM
+        from estimators.kalman import KalmanFilter
+
+        if not isinstance(estimator, (KalmanFilter, IMM)):
             raise ValueError(f"InnovationLoss: {type(estimator).__name__} has no predictive density of its measurements "
                              "to train on (a KalmanFilter or an IMM has); train it with DistanceWeightedLoss on the "
                              "target states")

@@ -62,7 +62,7 @@ def rollout(estimator: Estimator, sequence: TensorDictBase, state: TensorDictBas
     if isinstance(estimator, KalmanFilter):
         needed = (keys.PRIOR_STATE, keys.PRIOR_COVARIANCE, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE)
     elif isinstance(estimator, IMM):
-        needed = (keys.IMM_PROBABILITIES, keys.IMM_STATE, keys.IMM_COVARIANCE)
+        needed = (keys.IMM_PROBABILITIES, keys.POSTERIOR_STATE, keys.POSTERIOR_COVARIANCE)
     else:
         raise ValueError(f"rollout(smooth=True): {type(estimator).__name__} has no smoother; the RTS smoother is the "
                          "KalmanFilter's (and UnscentedKalmanFilter's), the two-pass smoother the IMM's")

@@ -100,7 +100,9 @@ def imm_smooth(imm, outputs: TensorDictBase, sequence: TensorDictBase) -> tuple[
     """The IMM's two-pass smoother (module docstring) from its rollout ``outputs`` (its
     posteriors and mode probabilities) over ``sequence`` (the measurements again): the
     smoothed states ``[*B, T, 6]``, covariances ``[*B, T, 6, 6]`` and mode probabilities
-    ``[*B, T, r]``. A track's start keeps the IMM's posterior there."""
+    ``[*B, T, r]``. The second pass starts each track from the IMM's posterior at its start;
+    its own posteriors (the last step's is the smoothed one) are the moment-matched model's,
+    not the IMM's."""
     posterior_x, posterior_P = outputs.get(keys.POSTERIOR_STATE), outputs.get(keys.POSTERIOR_COVARIANCE)
     dtype = posterior_x.dtype
     dt, starts = sequence.get(keys.DT).to(dtype), sequence.get(keys.IS_INIT)[..., 0]

@@ -6,10 +6,11 @@ Per sequence, scan by scan (a RadarScenes scene is one scan of one of the four r
 1. the scan's moving detections (``|vr_compensated| >= --min-speed``; the static world and
    the stopped cars go) are clustered in the sequence frame (connected components of
    detections within ``--cluster-distance`` of each other): one cluster, one measurement;
-2. each cluster becomes an ``(x, y, vx, vy)`` measurement as the converter makes one
-   (``datamodules/sequence_windows.py``): the mean position with the detections' polar noise
-   and the contour offset's variance, and the Doppler least-squares velocity with its
-   covariance (an unobservable direction gets a large variance);
+2. each cluster becomes an ``(x, y, vx, vy)`` measurement like the converter's
+   (``datamodules/sequence_windows.py``), without its point selection, Doppler spread and
+   yaw-rate terms: the mean of every detection's position with their polar noise and the
+   contour offset's variance, and the Doppler least-squares velocity with its covariance (an
+   unobservable direction gets a large variance);
 3. :class:`tracking.Tracker` steps with them (gate, GNN or JPDA, M-of-N confirmation,
    deletion after misses, births). A target is inside one radar's field of view and
    unseen by the others, so a track misses most scans: confirmation counts hits whenever
@@ -21,7 +22,8 @@ Written under ``OUT``: ``tracks/<sequence>.parquet`` (every track at every scan:
 sequence, the scan's timestamp and sensor, the track id, whether confirmed, the state and its
 position covariance), ``summary.json`` (per sequence: scans, detections used, tracks, scans
 per second; with ground truth, the mean GOSPA of the confirmed tracks against the objects
-seen in the last ``--visible-for`` seconds, and the mean track-count error) and, with
+seen moving (a detection the tracker would use) in the last ``--visible-for`` seconds, and
+the mean track-count error) and, with
 ``--figure``, ``tracks.png`` (one sequence's confirmed tracks over the true paths). Each file
 is written under a temporary name and renamed when complete. The ground truth is read only
 to score; nothing the tracker runs reads it.
@@ -169,9 +171,10 @@ def track_sequence(tracker, scans: Scans, name: str, progress=None) -> dict[str,
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
 
 
-def visible_truth(dataset, name: str, scans: Scans, visible_for: float):
-    """Per scan, the true ``(x, y)`` of every object with a detection (any sensor, any
-    label but static) in the last ``visible_for`` seconds; None without ground truth."""
+def visible_truth(dataset, name: str, scans: Scans, visible_for: float, min_speed: float):
+    """Per scan, the true ``(x, y)`` of every object with a detection the tracker would use
+    (any sensor, any label but static, ``|vr_compensated| >= min_speed``) in the last
+    ``visible_for`` seconds; None without ground truth."""
     import pyarrow.parquet as pq
 
     path = dataset.ground_truth_path(name)
@@ -180,9 +183,10 @@ def visible_truth(dataset, name: str, scans: Scans, visible_for: float):
     from datamodules.layout import Label
     from datamodules.sequence_windows import _interpolate_truth
 
-    sequence = dataset.read_sequence(name, fields=("timestamp", "label_id", "track_id"))
+    sequence = dataset.read_sequence(name, fields=("timestamp", "label_id", "track_id", "vr_compensated"))
     radar = sequence.radar
-    objects = (radar["track_id"] != b"") & (radar["label_id"] != int(Label.STATIC))
+    objects = ((radar["track_id"] != b"") & (radar["label_id"] != int(Label.STATIC))
+               & (np.abs(radar["vr_compensated"]) >= min_speed))
     seen_name, seen_time = radar["track_id"][objects], radar["timestamp"][objects].astype(np.int64)
     names, seen_code = np.unique(seen_name, return_inverse=True)
     table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"])
@@ -280,7 +284,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--tentative-misses", type=int, default=2,
                         help="consecutive scans without a hit that delete a tentative track (default: %(default)s)")
     parser.add_argument("--visible-for", type=float, default=0.5,
-                        help="with ground truth: an object detected within this many seconds is one to track "
+                        help="with ground truth: an object detected moving within this many seconds is one to track "
                              "(default: %(default)s)")
     parser.add_argument("--cutoff", type=float, default=5.0, help="GOSPA's cut-off c, m (default: %(default)s)")
     parser.add_argument("--figure", action="store_true", help="also draw the first sequence's tracks over the truth")
@@ -334,7 +338,7 @@ def run(args) -> dict:
                      "tracks": int(len(np.unique(rows["track_id"]))),
                      "confirmed_tracks": int(len(np.unique(rows["track_id"][rows["confirmed"].astype(bool)]))),
                      "scans_per_s": len(scans.time) / elapsed if elapsed > 0 else None}
-            truth = visible_truth(dataset, name, scans, args.visible_for)
+            truth = visible_truth(dataset, name, scans, args.visible_for, args.min_speed)
             if truth is not None:
                 entry.update(score(rows, truth, args.cutoff))
             summary["sequences"][name] = entry

@@ -137,7 +137,8 @@ class Tracker:
             is processed in its place in time, by replaying the tracks from just before it
             through it and every later scan (exactly the tracks in-order scans give; the ids
             of tracks born after the late scan may change, and the replay costs a step per
-            later scan). An older scan is an error naming the lag.
+            later scan; a late scan with the time of a kept one is taken after it, as scans of
+            one time are in order of arrival). An older scan is an error naming the lag.
     """
 
     def __init__(self, estimator, gate_probability: float = 0.99, confirm_hits: int = 3, confirm_window: int | None = 5,
@@ -167,8 +168,11 @@ class Tracker:
         self.tentative_misses, self.confirmed_first, self.association = tentative_misses, bool(confirmed_first), association
         self.pre_gate, self.margin = pre_gate, float(margin)
         self.sensors = {name: with_measurement(estimator, model) for name, model in (sensors or {}).items()}
-        if out_of_sequence_lag is not None and not (isinstance(out_of_sequence_lag, (int, float)) and out_of_sequence_lag >= 0):
-            raise ValueError(f"Tracker: out_of_sequence_lag must be None or a number of seconds >= 0, got {out_of_sequence_lag!r}")
+        if out_of_sequence_lag is not None and (isinstance(out_of_sequence_lag, bool)
+                                                or not isinstance(out_of_sequence_lag, (int, float))
+                                                or not 0 <= out_of_sequence_lag < float("inf")):
+            raise ValueError(f"Tracker: out_of_sequence_lag must be None or a finite number of seconds >= 0, "
+                             f"got {out_of_sequence_lag!r}")
         self.out_of_sequence_lag = out_of_sequence_lag
 
     def _associate(self, prediction: dict, tracks: Tensor, z: Tensor, R: Tensor, context: dict,
@@ -258,7 +262,9 @@ class Tracker:
             return after
         recent = tuple(s for s in (tracks.history if tracks is not None else ()) if s.time >= time - self.out_of_sequence_lag)
         before = replace(tracks, history=()) if tracks is not None else None
-        return replace(after, history=(*recent, _Scan(time, z, R, context, sensor, before)))
+        # Copies: a caller that refills one buffer every scan must not rewrite the replay.
+        kept = _Scan(time, z.clone(), R.clone(), {k: v.clone() for k, v in context.items()}, sensor, before)
+        return replace(after, history=(*recent, kept))
 
     def _out_of_sequence(self, tracks: Tracks, late: _Scan) -> Tracks:
         """The tracks as if ``late`` had come in its place in time: replayed from the tracks
@@ -273,6 +279,9 @@ class Tracker:
                              f"last scan's {tracks.time} s, more than the out_of_sequence_lag of {lag:g} s")
         earlier = tuple(s for s in tracks.history if s.time <= late.time)
         later = [s for s in tracks.history if s.time > late.time]  # the newest scan at least
+        if not later:
+            raise ValueError("Tracker.step: a late scan, but these tracks carry no history of recent scans (they come "
+                             "from a tracker without out_of_sequence_lag)")
         base = later[0].before
         replayed = replace(base, history=earlier) if base is not None else None
         for scan in (late, *later):

@@ -72,15 +72,36 @@ def test_the_config_is_the_recipes_class_path_form():
             "motion": {"class_path": "estimators.motion.ConstantVelocity", "init_args": {"noise_std": 2.5, "learnable": True}},
             "measurement": {"class_path": "estimators.measurements.RadarDetection",
                             "init_args": {"tangential_velocity_std": 7.0}},
-            "initial_acceleration_std": 1.5, "validate": False}}
+            "initial_acceleration_std": 1.5, "validate": False,
+            "float64_fallback": True, "compile": False, "native": True}}  # the defaults too
     rebuilt = config.from_config(described)
     assert rebuilt.motion.noise_std.item() == pytest.approx(2.5) and rebuilt.validate is False
 
 
 def test_a_parents_init_does_not_overwrite_the_subclass_settings():
     # UnscentedKalmanFilter and OracleFilter call KalmanFilter.__init__ with other arguments.
-    assert config.to_config(UnscentedKalmanFilter(alpha=0.9))["init_args"] == {"alpha": 0.9}
-    assert config.to_config(OracleFilter(residual_std=0.3))["init_args"] == {"residual_std": 0.3}
+    ukf = config.to_config(UnscentedKalmanFilter(alpha=0.9))["init_args"]
+    assert ukf["alpha"] == 0.9 and ukf["kappa"] == 0.0 and "native" not in ukf  # its own signature's
+    assert config.to_config(OracleFilter(residual_std=0.3))["init_args"]["residual_std"] == 0.3
+
+
+def test_the_record_is_a_snapshot_and_positional_settings_rebuild():
+    transition = [[0.9, 0.1], [0.2, 0.8]]
+    imm = IMM(models=[ConstantVelocity(), ConstantAcceleration()], transition=transition)
+    transition[0][0] = 0.5  # the caller's list changes; the filter and its record do not
+    assert config.to_config(imm)["init_args"]["transition"] == [[0.9, 0.1], [0.2, 0.8]]
+
+    class Bank(ConstantVelocity):
+        def __init__(self, *rates: float, noise_std: float = 1.0) -> None:
+            super().__init__(noise_std=noise_std)
+            self.rates = rates
+
+    import sys
+    module = sys.modules[__name__]
+    module.Bank = Bank  # importable by class path, as a user's own model would be
+    Bank.__qualname__ = "Bank"
+    rebuilt = config.from_config(config.to_config(Bank(0.1, 0.2, noise_std=2.0)))
+    assert rebuilt.rates == (0.1, 0.2) and float(rebuilt.noise_std) == pytest.approx(2.0)
 
 
 def test_bad_files_and_configs_are_refused_by_name(tmp_path):

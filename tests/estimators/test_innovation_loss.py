@@ -51,8 +51,12 @@ def test_starts_and_padding_count_for_nothing():
 
 
 def test_an_estimator_without_a_predictive_density_is_named():
+    from estimators.baseline import MeasurementBaseline
+
     with pytest.raises(ValueError, match="InnovationLoss: KalmanNet has no predictive density"):
         InnovationLoss.check_estimator(KalmanNet())
+    with pytest.raises(ValueError, match="InnovationLoss: MeasurementBaseline has no predictive density"):
+        InnovationLoss.check_estimator(MeasurementBaseline())
     InnovationLoss.check_estimator(KalmanFilter())  # a filter with one trains
     with pytest.raises(ValueError, match="innovation.*missing"):
         InnovationLoss()(random_sequence(batch=2, steps=4))

@@ -214,3 +214,14 @@ def test_the_imm_smoother_runs_the_imms_own_radar_update(sigma_points):
     filtered = (out.get(keys.POSTERIOR_STATE)[..., :2] - truth).square().mean()
     smoothed = (out.get(keys.SMOOTHED_STATE)[..., :2] - truth).square().mean()
     assert float(smoothed) < 0.9 * float(filtered), (float(smoothed), float(filtered))
+
+
+
+def test_the_imm_smoother_takes_out_keys():
+    sequence = _restarting_sequence()
+    imm = IMM().double()
+    chosen = rollout(imm, sequence, smooth=True, out_keys=[keys.PRIOR_STATE])
+    whole = rollout(imm, sequence, smooth=True)
+    assert set(chosen.keys(True, True)) == {keys.PRIOR_STATE, keys.SMOOTHED_STATE, keys.SMOOTHED_COVARIANCE,
+                                            keys.SMOOTHED_IMM_PROBABILITIES}
+    torch.testing.assert_close(chosen.get(keys.SMOOTHED_STATE), whole.get(keys.SMOOTHED_STATE), rtol=0, atol=0)

@@ -223,5 +223,11 @@ def test_a_scan_older_than_the_lag_or_without_it_is_refused():
             tracks = tracker.step(tracks, time, z, R)
         with pytest.raises(ValueError, match=message):
             tracker.step(tracks, late_time, torch.zeros(1, 4), torch.eye(4)[None])
-    with pytest.raises(ValueError, match="out_of_sequence_lag must be None or a number of seconds >= 0"):
-        Tracker(kf, out_of_sequence_lag=-1.0)
+    for bad in (-1.0, True, float("inf")):
+        with pytest.raises(ValueError, match="out_of_sequence_lag must be None or a finite number of seconds >= 0"):
+            Tracker(kf, out_of_sequence_lag=bad)
+    without = None
+    for time, z, R in scans:
+        without = Tracker(kf).step(without, time, z, R)
+    with pytest.raises(ValueError, match="carry no history of recent scans"):
+        Tracker(kf, out_of_sequence_lag=1.0).step(without, 0.35, torch.zeros(1, 4), torch.eye(4)[None])
