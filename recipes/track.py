@@ -72,9 +72,15 @@ class Scans:
         return self.z[self.first[index]:end], self.R[self.first[index]:end]
 
 
-def cluster_scans(dataset, name: str, min_speed: float, cluster_distance: float, noise=None) -> Scans:
-    """The scans of sequence ``name`` with one ``(x, y, vx, vy)`` measurement per cluster of
-    moving detections (module docstring)."""
+# What the command reads of a sequence, once: the clustering's fields and the scoring's.
+READ_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated", "x_seq", "y_seq", "label_id",
+               "track_id")
+
+
+def cluster_scans(sequence, mountings: dict, min_speed: float, cluster_distance: float, noise=None) -> Scans:
+    """The scans of a sequence (:meth:`~datamodules.radarscenes.RadarScenes.read_sequence`'s,
+    with :data:`READ_FIELDS`), one ``(x, y, vx, vy)`` measurement per cluster of moving
+    detections (module docstring); ``mountings``: the dataset's sensor mountings."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -85,8 +91,6 @@ def cluster_scans(dataset, name: str, min_speed: float, cluster_distance: float,
     from datamodules.selection import doppler_velocity
 
     noise = noise if noise is not None else RadarNoise()
-    sequence = dataset.read_sequence(name, fields=("timestamp", "sensor_id", "range_sc", "azimuth_sc", "vr_compensated",
-                                                   "x_seq", "y_seq"))
     radar, scenes = sequence.radar, sequence.scenes
     moving = np.flatnonzero(np.abs(radar["vr_compensated"]) >= min_speed)
     scene = sequence.row_scene[moving]
@@ -100,7 +104,7 @@ def cluster_scans(dataset, name: str, min_speed: float, cluster_distance: float,
     moving, scene, label, x, y = moving[order], scene[order], label[order], x[order], y[order]
     starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]]) if len(moving) else np.zeros(0, np.int64)
     counts = np.diff(np.r_[starts, len(moving)])
-    mounts = np.array([dataset.mountings[k] for k in sorted(dataset.mountings)])
+    mounts = np.array([mountings[k] for k in sorted(mountings)])
     odometry = sequence.odometry
     ego_yaw = odometry["yaw_seq"][scenes.odometry_index[scene]]
     azimuth = radar["azimuth_sc"][moving]
@@ -171,35 +175,29 @@ def track_sequence(tracker, scans: Scans, name: str, progress=None) -> dict[str,
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
 
 
-def visible_truth(dataset, name: str, scans: Scans, visible_for: float, min_speed: float):
-    """Per scan, the true ``(x, y)`` of every object with a detection the tracker would use
-    (any sensor, any label but static, ``|vr_compensated| >= min_speed``) in the last
-    ``visible_for`` seconds; None without ground truth."""
-    import pyarrow.parquet as pq
-
-    path = dataset.ground_truth_path(name)
-    if path is None:
+def visible_truth(sequence, ground_truth_path, timestamps: np.ndarray, visible_for: float, min_speed: float):
+    """At each of ``timestamps`` (µs), the true ``(x, y)`` of every object with a detection the
+    tracker would use (any sensor, any label but static, ``|vr_compensated| >= min_speed``) in
+    the last ``visible_for`` seconds; None without ground truth (``ground_truth_path`` None)."""
+    if ground_truth_path is None:
         return None
     from datamodules.layout import Label
-    from datamodules.sequence_windows import _interpolate_truth
+    from datamodules.sequence_windows import _ground_truth, _interpolate_truth
 
-    sequence = dataset.read_sequence(name, fields=("timestamp", "label_id", "track_id", "vr_compensated"))
     radar = sequence.radar
     objects = ((radar["track_id"] != b"") & (radar["label_id"] != int(Label.STATIC))
                & (np.abs(radar["vr_compensated"]) >= min_speed))
-    seen_name, seen_time = radar["track_id"][objects], radar["timestamp"][objects].astype(np.int64)
-    names, seen_code = np.unique(seen_name, return_inverse=True)
-    table = pq.read_table(path, columns=["track_id", "timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre"])
-    gt_names = np.array(table.column("track_id").to_pylist(), dtype="S")
-    keep = np.isin(gt_names, names)
-    code = np.searchsorted(names, gt_names[keep])
-    columns = {k: table.column(k).to_numpy()[keep] for k in ("timestamp", "x", "y", "vx", "vy", "ax", "ay", "manoeuvre")}
-    order = np.lexsort((columns["timestamp"], code))
-    code, columns = code[order], {k: v[order] for k, v in columns.items()}
+    seen_time = radar["timestamp"][objects].astype(np.int64)
+    order = np.argsort(seen_time, kind="stable")
+    names, seen_code = np.unique(radar["track_id"][objects], return_inverse=True)
+    seen_time, seen_code = seen_time[order], seen_code[order]
+    code, columns = _ground_truth(ground_truth_path, names)  # the converter's reader: checked, sorted by (object, time)
     window = int(visible_for * 1e6)
+    low = np.searchsorted(seen_time, timestamps - window, side="right")  # detections in (stamp - window, stamp]
+    high = np.searchsorted(seen_time, timestamps, side="right")
     truth = []
-    for stamp in scans.timestamp:
-        recent = np.unique(seen_code[(seen_time <= stamp) & (seen_time > stamp - window)])
+    for stamp, start, end in zip(timestamps, low, high):
+        recent = np.unique(seen_code[start:end])
         state, _, found = _interpolate_truth(code, columns, recent, np.full(len(recent), stamp, np.int64))
         truth.append(state[found, :2])
     return truth
@@ -324,11 +322,16 @@ def run(args) -> dict:
     out = files.make_output_dir(Path(args.out))
     (out / "tracks").mkdir(exist_ok=True)
     tracker = make_tracker(args.filter, args.association, args.max_misses, args.confirm_hits, args.tentative_misses)
-    prepared = [(name, cluster_scans(dataset, name, args.min_speed, args.cluster_distance)) for name in names]
+    prepared = []
+    for name in names:  # each sequence read once, for its clusters and its truth
+        sequence = dataset.read_sequence(name, fields=READ_FIELDS)
+        scans = cluster_scans(sequence, dataset.mountings, args.min_speed, args.cluster_distance)
+        truth = visible_truth(sequence, dataset.ground_truth_path(name), scans.timestamp, args.visible_for, args.min_speed)
+        prepared.append((name, scans, truth))
     summary = {"settings": {k: v for k, v in vars(args).items() if k not in ("src", "out", "no_progress")},
                "sequences": {}}
-    with tqdm(total=sum(len(s.time) for _, s in prepared), desc="tracking", unit="scan", disable=args.no_progress) as bar:
-        for index, (name, scans) in enumerate(prepared):
+    with tqdm(total=sum(len(s.time) for _, s, _ in prepared), desc="tracking", unit="scan", disable=args.no_progress) as bar:
+        for index, (name, scans, truth) in enumerate(prepared):
             started = time.perf_counter()
             rows = track_sequence(tracker, scans, name, bar)
             elapsed = time.perf_counter() - started
@@ -338,7 +341,6 @@ def run(args) -> dict:
                      "tracks": int(len(np.unique(rows["track_id"]))),
                      "confirmed_tracks": int(len(np.unique(rows["track_id"][rows["confirmed"].astype(bool)]))),
                      "scans_per_s": len(scans.time) / elapsed if elapsed > 0 else None}
-            truth = visible_truth(dataset, name, scans, args.visible_for, args.min_speed)
             if truth is not None:
                 entry.update(score(rows, truth, args.cutoff))
             summary["sequences"][name] = entry
