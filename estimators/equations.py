@@ -6,7 +6,7 @@ each filter:
 
 * a track starts (:func:`initial_estimate`), or the previous posterior is predicted
   (:func:`predict`; the IMM mixes first, :func:`mix`);
-* each of the step's points updates in turn: :func:`kalman_update` (Joseph form, ``H`` the
+* each of the step's points updates in turn (:func:`sequential_updates`): :func:`kalman_update` (Joseph form, ``H`` the
   measurement model's Jacobian at the prior: an EKF for a nonlinear model) or
   :func:`unscented_update` (:class:`SigmaPoints` through ``h``), each from its predicted
   measurement (:func:`linearised_measurement`, :func:`unscented_measurement`: what a tracker
@@ -279,6 +279,19 @@ def measurement_update(state, covariance, z, R, valid, measurement, context, sig
     if sigma_points is None:
         return kalman_update(state, covariance, z, R, valid, measurement, context)
     return unscented_update(state, covariance, z, R, valid, measurement, context, sigma_points)
+
+
+def sequential_updates(state, covariance, z, R, valid, measurement, context,
+                       sigma_points: SigmaPoints | None = None) -> tuple[Tensor, Tensor, list[dict]]:
+    """A step's points ``z [*B, P, n]`` (``R``, ``valid [*B, P]``, ``context`` entries ``[*B, P, k]``)
+    in turn, each :func:`measurement_update` from the previous one's posterior: the step's
+    posterior state and covariance, and every update's outputs in order."""
+    outs = []
+    for point in range(z.shape[-2]):
+        outs.append(measurement_update(state, covariance, z[..., point, :], R[..., point, :, :], valid[..., point],
+                                       measurement, {k: v[..., point, :] for k, v in context.items()}, sigma_points))
+        state, covariance = outs[-1]["state"], outs[-1]["covariance"]
+    return state, covariance, outs
 
 
 def mix(probabilities: Tensor, states: Tensor, covariances: Tensor, transition_matrix: Tensor):

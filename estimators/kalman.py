@@ -147,17 +147,10 @@ class KalmanFilter(Estimator):
         [*B, 6, 6]``, each point where ``updates [*B, P]`` in turn (``z [*B, P, n]``, ``R``,
         ``context`` entries ``[*B, P, k]``); the schema's outputs. A tracker calls it after
         gating on the prior, without predicting again."""
-        prior_state, prior_cov = state, covariance
-        residuals, covariances, log_likelihoods = [], [], []
-        for point in range(z.shape[-2]):
-            out = eq.measurement_update(state, covariance, z[..., point, :], R[..., point, :, :], updates[..., point],
-                                        self.measurement, {k: v[..., point, :] for k, v in context.items()},
-                                        self.sigma_points)
-            state, covariance = out["state"], out["covariance"]
-            residuals.append(out["residual"])
-            covariances.append(out["innovation_covariance"])
-            log_likelihoods.append(out["log_likelihood"])
-        return schema_outputs(prior_state, prior_cov, state, covariance, residuals, covariances, log_likelihoods, updates)
+        posterior, posterior_cov, outs = eq.sequential_updates(state, covariance, z, R, updates, self.measurement, context,
+                                                               self.sigma_points)
+        return schema_outputs(state, covariance, posterior, posterior_cov, [o["residual"] for o in outs],
+                              [o["innovation_covariance"] for o in outs], [o["log_likelihood"] for o in outs], updates)
 
 
 class UnscentedKalmanFilter(KalmanFilter):

@@ -48,7 +48,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from estimators import keys
-from estimators.equations import combine, measurement_update, symmetrise
+from estimators.equations import combine, sequential_updates, symmetrise
 
 
 def _rts_step(x: Tensor, P: Tensor, prior_x: Tensor, prior_P: Tensor, F: Tensor, next_x: Tensor,
@@ -117,11 +117,8 @@ def imm_smooth(imm, outputs: TensorDictBase, sequence: TensorDictBase) -> tuple[
     for t in range(1, dt.shape[-1]):
         prior_x, prior_P = combine(modes[..., t, :], (F_modes[..., t, :, :, :] @ x[..., None, :, None]).squeeze(-1),
                                    F_modes[..., t, :, :, :] @ P.unsqueeze(-3) @ F_modes[..., t, :, :, :].mT + Q_modes[..., t, :, :, :])
-        x, P = prior_x, prior_P
-        for point in range(z.shape[-2]):
-            out = measurement_update(x, P, z[..., t, point, :], R[..., t, point, :, :], mask[..., t, point], imm.measurement,
-                                     {k: v[..., t, point, :] for k, v in context.items()}, imm.sigma_points)
-            x, P = out["state"], out["covariance"]
+        x, P, _ = sequential_updates(prior_x, prior_P, z[..., t, :, :], R[..., t, :, :, :], mask[..., t, :],
+                                     imm.measurement, {k: v[..., t, :, :] for k, v in context.items()}, imm.sigma_points)
         restart = starts[..., t]
         x = torch.where(restart[..., None], posterior_x[..., t, :], x)
         P = torch.where(restart[..., None, None], posterior_P[..., t, :, :], P)
